@@ -1,0 +1,1 @@
+"""Gassidy applications: the headless CLI and the viser viewer."""

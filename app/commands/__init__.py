@@ -1,0 +1,8 @@
+"""One module per `gassidy` sub-command; each exposes ``register(subparsers)``.
+
+A module's ``register`` adds its parser and sets ``func`` (args -> exit code) as default.
+"""
+
+COMMAND_MODULES = [
+    "app.commands.render_demo",
+]

@@ -1,0 +1,1 @@
+"""Instance segmentation sources behind one interface (see base.py)."""
