@@ -1,0 +1,67 @@
+# Gassidy base configuration: every key with its default (gassidy_core/config.py holds the
+# ranges and is tested against this file, so the two cannot drift). Dataset configs say
+# `inherit_from: base.yaml` and list only what differs. Override any key on the command
+# line with `--set section.key=value`.
+
+render:
+  backend: auto          # auto (gsplat on CUDA, else the C++ CPU kernel) | cpu | reference | gsplat
+  near_m: 0.01           # > 0; Gaussians closer to the camera than this (metres) are culled
+  eps2d: 0.3             # >= 0; 2D low-pass dilation added to every projected covariance (px^2)
+  background: [0.0, 0.0, 0.0]  # RGB behind the map, each in [0, 1]
+
+loss:                    # lambda_a = lambda_lo + (lambda_up - lambda_lo) * invalid-depth fraction
+  lambda_lo: 0.88        # [0, 1]; photometric weight when all depth is valid
+  lambda_up: 0.95        # [0, 1], >= lambda_lo; photometric weight when no depth is valid
+
+tracking:
+  coarse_iters: 40       # >= 2; coarse-phase iterations K (background loss; yields the loss flows)
+  fine_max_iters: 60     # >= 0; iteration cap of the fine phase
+  fine_tol: 1.0e-4       # > 0; fine phase stops when the pose update norm falls below this
+  lr_rotation: 0.003     # > 0
+  lr_translation: 0.002  # > 0
+  constant_velocity: false  # start from a constant-velocity prediction instead of the previous pose
+  exposure: false        # optimise a per-frame affine exposure correction
+  resolution_scale: 0.5  # (0, 1]; tracking renders at this fraction of the processing resolution
+  pyramid_levels: 1      # >= 1; coarse-to-fine pyramid levels
+
+dynamics:
+  theta: 0.999           # (0, 1); dynamic this frame when P(dynamic) > theta
+  aic_rule: lower        # lower (lower AIC wins) | paper_literal (1 component when AIC_2 > 0, as the paper's §IV)
+  static_frames_to_return: 3  # >= 1; consecutive static frames before an excluded object is used again
+  gmm_max_components: 2  # 1 or 2; 1 = nothing is ever dynamic
+  seed: 0                # GMM random seed
+
+keyframes:
+  iou_max: 0.8           # (0, 1]; keyframe when co-visibility IoU with the last keyframe < this
+  oc_min: 0.2            # [0, 1]; ... and the overlap coefficient > this
+  translation_frac: 0.08 # > 0; or when translation since the last keyframe > this * median depth
+  max_gap: 30            # >= 1; or at least every this many frames
+
+mapping:
+  window_size: 8         # >= 1; keyframes optimised together
+  iters: 40              # >= 0; mapping iterations per keyframe
+  init_iters: 200        # >= 0; mapping iterations on the first frame
+  downsample_first: 32   # >= 1; one in this many valid pixels seeds the map on the first frame
+  downsample_keyframe: 128  # >= 1; one in this many pixels adds Gaussians on later keyframes
+  opacity_prune: 0.05    # [0, 1); Gaussians below this opacity are removed
+  scale_reg: 10.0        # >= 0; weight of the scale regulariser
+  lr_means: 1.0e-4       # learning rates, all > 0
+  lr_colors: 2.5e-3
+  lr_opacity: 0.05
+  lr_scales: 1.0e-3
+  lr_rotations: 1.0e-3
+  threaded: false        # mapping in its own thread (results must not depend on timing)
+
+slam:
+  dynamic: true          # false = the static GS-SLAM-style baseline (no masks, lifecycle, pruning)
+  deterministic: true    # seed everything, deterministic kernels
+
+data:
+  start: 0               # >= 0; first frame index
+  stride: 1              # >= 1; every stride-th frame
+  max_frames: 0          # >= 0; 0 = all
+  width: 0               # >= 0; processing width in pixels, 0 = native
+  height: 0              # >= 0; processing height in pixels, 0 = native
+  depth_scale: 5000.0    # > 0; depth PNG units per metre (TUM and BONN: 5000)
+  max_depth_m: 0.0       # >= 0; depth beyond this is invalid, 0 = no cap
+  prefetch: 4            # >= 0; frames decoded ahead in a background thread, 0 = synchronous

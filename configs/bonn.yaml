@@ -1,0 +1,6 @@
+# BONN RGB-D Dynamic: denser depth, so the map is seeded more sparsely (SPEC §3: 64 / 256).
+inherit_from: base.yaml
+
+mapping:
+  downsample_first: 64
+  downsample_keyframe: 256
