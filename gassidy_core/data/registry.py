@@ -1,0 +1,127 @@
+"""Short dataset names (``tum/walk_xyz``, ``bonn/balloon``) -> official folders under a data
+root, and :func:`open_dataset`, which picks the loader.
+
+Data root: the ``data_root`` argument, else ``$GASSIDY_DATA``, else ``./data``. A sequence
+folder is looked for as ``<root>/<folder>`` and as ``<root>/tum/<folder>`` (or
+``<root>/bonn/<folder>``), so both a flat download directory and one sorted by dataset work.
+"""
+from __future__ import annotations
+
+import inspect
+import os
+from pathlib import Path
+from typing import Callable
+
+from gassidy_core.errors import DatasetError
+from gassidy_core.data.base import Dataset
+from gassidy_core.data.bonn import BONN_DOWNLOAD_URL, BonnDataset
+from gassidy_core.data.tum import TUM_DOWNLOAD_URL, TUMDataset, missing_folder_error
+
+_TUM = {
+    # dynamic fr3 sequences
+    "walk_static": "walking_static", "walk_xyz": "walking_xyz",
+    "walk_half": "walking_halfsphere", "walk_rpy": "walking_rpy",
+    "sit_static": "sitting_static", "sit_xyz": "sitting_xyz",
+    "sit_half": "sitting_halfsphere", "sit_rpy": "sitting_rpy",
+}
+TUM_SEQUENCES = {f"tum/{k}": f"rgbd_dataset_freiburg3_{v}" for k, v in _TUM.items()}
+TUM_SEQUENCES.update({
+    # static references
+    "tum/fr1_desk": "rgbd_dataset_freiburg1_desk",
+    "tum/fr1_xyz": "rgbd_dataset_freiburg1_xyz",
+    "tum/fr1_room": "rgbd_dataset_freiburg1_room",
+    "tum/fr2_xyz": "rgbd_dataset_freiburg2_xyz",
+    "tum/fr3_office": "rgbd_dataset_freiburg3_long_office_household",
+})
+
+# BONN folder names as published (rgbd_bonn_<sequence>); short aliases first, then every
+# official sequence name also accepted as is (bonn/person_tracking2 ...).
+_BONN_OFFICIAL = (
+    "balloon", "balloon2", "balloon_tracking", "balloon_tracking2", "crowd", "crowd2", "crowd3",
+    "kidnapping_box", "kidnapping_box2", "moving_nonobstructing_box", "moving_nonobstructing_box2",
+    "moving_obstructing_box", "moving_obstructing_box2", "person_tracking", "person_tracking2",
+    "placing_nonobstructing_box", "placing_nonobstructing_box2", "placing_nonobstructing_box3",
+    "placing_obstructing_box", "removing_nonobstructing_box", "removing_nonobstructing_box2",
+    "removing_obstructing_box", "synchronous", "synchronous2", "static", "static_close_far",
+)
+_BONN_ALIASES = {
+    "ps_track": "person_tracking", "ps_track2": "person_tracking2",
+    "mv_box": "moving_nonobstructing_box", "mv_box2": "moving_nonobstructing_box2",
+    "mv_obs_box": "moving_obstructing_box", "mv_obs_box2": "moving_obstructing_box2",
+    "sync": "synchronous", "sync2": "synchronous2",
+}
+BONN_SEQUENCES = {f"bonn/{k}": f"rgbd_bonn_{v}" for k, v in _BONN_ALIASES.items()}
+BONN_SEQUENCES.update({f"bonn/{v}": f"rgbd_bonn_{v}" for v in _BONN_OFFICIAL})
+
+SEQUENCES: dict[str, str] = {**TUM_SEQUENCES, **BONN_SEQUENCES}
+
+# Other loaders (e.g. the built-in synthetic scene) can claim a name prefix here:
+# register_loader("synthetic", lambda name, data_root, **options: SyntheticDataset(...)).
+_LOADERS: dict[str, Callable[..., Dataset]] = {}
+
+
+def register_loader(prefix: str, factory: Callable[..., Dataset]) -> None:
+    """Route names ``<prefix>`` and ``<prefix>/...`` to ``factory(name, data_root, **options)``."""
+    _LOADERS[prefix.strip("/")] = factory
+
+
+def default_data_root(data_root: str | Path | None = None) -> Path:
+    if data_root is not None:
+        return Path(data_root).expanduser()
+    env = os.environ.get("GASSIDY_DATA")
+    return Path(env).expanduser() if env else Path("data")
+
+
+def _is_bonn(path: Path) -> bool:
+    return "bonn" in path.name.lower()
+
+
+def resolve(name_or_path: str | Path, data_root: str | Path | None = None) -> Path:
+    """Folder of a short name, an official folder name under the data root, or a path.
+    DatasetError (naming every path looked at, the layout and the download page) if absent."""
+    text = str(name_or_path)
+    root = default_data_root(data_root)
+    prefix = text.split("/", 1)[0]
+    if text in SEQUENCES:
+        folder = SEQUENCES[text]
+        candidates = [root / folder, root / prefix / folder]
+    elif prefix in ("tum", "bonn") and not Path(text).exists():
+        known = sorted(k for k in SEQUENCES if k.startswith(prefix + "/"))
+        raise DatasetError(f"unknown dataset name {text!r}; known {prefix} names: {', '.join(known)}")
+    else:
+        p = Path(text).expanduser()
+        candidates = [p] if (p.is_absolute() or p.exists() or len(p.parts) > 1) else [p, root / p]
+    for c in candidates:
+        if c.is_dir():
+            return c
+    bonn = _is_bonn(candidates[0]) or prefix == "bonn"
+    kind = "BONN RGB-D Dynamic" if bonn else "TUM RGB-D"
+    err = missing_folder_error(candidates[0], kind, BONN_DOWNLOAD_URL if bonn else TUM_DOWNLOAD_URL)
+    if len(candidates) > 1:
+        looked = ", ".join(str(c) for c in candidates)
+        err = DatasetError(f"{err} (looked at: {looked}; data root from data_root, $GASSIDY_DATA or ./data)")
+    raise err
+
+
+def open_dataset(name_or_path: str | Path, data_root: str | Path | None = None, **options) -> Dataset:
+    """Open a sequence by short name (``tum/walk_xyz``, ``bonn/balloon``), official folder
+    name under the data root, or path. BONN loader for folders named ``*bonn*``, the TUM
+    loader otherwise (freiburg1/2/3 calibration by name, else ``intrinsics.json``/``.yaml``).
+    ``options`` go to the loader: start, stride, max_frames, width, height, depth_scale, ...
+    """
+    text = str(name_or_path)
+    prefix = text.split("/", 1)[0]
+    if prefix in _LOADERS:
+        return _LOADERS[prefix](text, data_root, **options)
+    folder = resolve(name_or_path, data_root)
+    cls = BonnDataset if (_is_bonn(folder.resolve()) or text in BONN_SEQUENCES) else TUMDataset
+    allowed = set(inspect.signature(cls.__init__).parameters) - {"self", "root"}
+    unknown = sorted(set(options) - allowed)
+    if unknown:
+        raise DatasetError(f"unknown dataset option(s) {', '.join(unknown)} for {folder}; "
+                           f"allowed: {', '.join(sorted(allowed))}")
+    return cls(folder, **options)
+
+
+def known_names() -> list[str]:
+    return sorted(SEQUENCES) + sorted(_LOADERS)
