@@ -1,0 +1,70 @@
+"""Pick a segmentation source from the user's options."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from gassidy_core.errors import SegmentationError
+from gassidy_core.segmentation.base import Segmenter
+
+
+def parse_classes(classes) -> list[str] | None:
+    """"person,chair" or ["person", "chair"] -> ["person", "chair"]; empty/None -> None."""
+    if classes is None:
+        return None
+    if isinstance(classes, str):
+        classes = classes.split(",")
+    names = [str(c).strip() for c in classes if str(c).strip()]
+    return names or None
+
+
+def make_segmenter(
+    seg_model: str | None = None,
+    masks_dir: str | None = None,
+    *,
+    classes=None,
+    conf: float = 0.25,
+    iou: float = 0.45,
+    threads: int = 2,
+    assoc_iou: float = 0.3,
+    max_age: int = 30,
+    tracker: str = "bytetrack.yaml",
+    device: str | None = None,
+    resize_masks: bool = False,
+) -> Segmenter | None:
+    """The segmenter for ``--seg-model`` / ``--masks`` (None when neither is given).
+
+    ``*.tflite`` -> LiteRT YOLO-seg wrapped in IoU+class association (``assoc_iou``,
+    ``max_age``); ``*.pt`` / ``*.onnx`` -> Ultralytics YOLO-seg with its tracker; a folder
+    (``masks_dir``, or a folder given as ``seg_model``) -> the mask folder reader.
+    ``classes``: names to keep ("person,chair" or a list); ``conf``/``iou``: detection
+    confidence and NMS IoU; ``threads``: LiteRT threads.
+    """
+    if seg_model and masks_dir:
+        raise SegmentationError(
+            f"give either a segmentation model ({seg_model}) or a mask folder ({masks_dir}), not both"
+        )
+    if not seg_model and not masks_dir:
+        return None
+    names = parse_classes(classes)
+    if masks_dir or Path(seg_model).is_dir():
+        from gassidy_core.segmentation.mask_folder import MaskFolderSegmenter
+
+        return MaskFolderSegmenter(masks_dir or seg_model, resize_to_frame=resize_masks)
+    path = Path(seg_model)
+    suffix = path.suffix.lower()
+    if suffix == ".tflite":
+        from gassidy_core.segmentation.association import TrackingSegmenter
+        from gassidy_core.segmentation.litert_yolo import LiteRTYoloSegmenter
+
+        inner = LiteRTYoloSegmenter(path, classes=names, conf=conf, iou=iou, threads=threads)
+        return TrackingSegmenter(inner, iou_threshold=assoc_iou, max_age=max_age)
+    if suffix in (".pt", ".onnx"):
+        from gassidy_core.segmentation.ultralytics_yolo import UltralyticsYoloSegmenter
+
+        return UltralyticsYoloSegmenter(
+            path, classes=names, conf=conf, iou=iou, tracker=tracker, device=device
+        )
+    raise SegmentationError(
+        f"segmentation model {path}: unknown kind {suffix or '(no extension)'!r}; expected a "
+        "*.tflite (LiteRT), *.pt / *.onnx (Ultralytics) file or a mask folder"
+    )
