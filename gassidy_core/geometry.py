@@ -185,7 +185,9 @@ def _so3_coeffs(phi: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     a = torch.where(small, _series(theta2, _A_COEFFS), torch.sin(theta) / theta)
     # 2 sin^2(t/2) / t^2 instead of (1 - cos t) / t^2: no cancellation in float32.
     b = torch.where(small, _series(theta2, _B_COEFFS), 0.5 * (torch.sin(half) / half) ** 2)
-    c = torch.where(small, _series(theta2, _C_COEFFS), (theta - torch.sin(theta)) / (theta2 * theta))
+    # theta (never 0) rather than theta2 in the divisor: the discarded branch must stay
+    # finite too, or its NaN reaches the gradient at phi = 0.
+    c = torch.where(small, _series(theta2, _C_COEFFS), (theta - torch.sin(theta)) / (theta * theta * theta))
     e = lambda t: t[..., None, None]  # noqa: E731
     return e(theta2), e(a), e(b), e(c)
 

@@ -123,6 +123,22 @@ def test_so3_exp_gradient_finite_at_zero(dtype: torch.dtype) -> None:
         np.testing.assert_allclose(jac[..., i].numpy(), hat(torch.eye(3, dtype=torch.float64)[i]).numpy(), atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_se3_exp_gradient_at_zero_is_the_generator(dtype: torch.dtype) -> None:
+    # Tracking differentiates se3_exp(xi) @ T at exactly xi = 0, every iteration.
+    xi = torch.zeros(6, dtype=dtype, requires_grad=True)
+    se3_exp(xi).sum().backward()
+    assert torch.isfinite(xi.grad).all()
+    jac = torch.autograd.functional.jacobian(se3_exp, torch.zeros(6, dtype=torch.float64))
+    for i in range(6):
+        G = torch.zeros(4, 4, dtype=torch.float64)
+        if i < 3:
+            G[i, 3] = 1.0
+        else:
+            G[:3, :3] = hat(torch.eye(3, dtype=torch.float64)[i - 3])
+        np.testing.assert_allclose(jac[..., i].numpy(), G.numpy(), atol=1e-12)
+
+
 def test_so3_log_gradient_finite_at_identity() -> None:
     R = torch.eye(3, dtype=torch.float64, requires_grad=True)
     so3_log(R).sum().backward()
