@@ -1,0 +1,76 @@
+"""The compiled CPU rasterizer (rasterizer.cpp), built on first use and cached.
+
+Built with ``torch.utils.cpp_extension.load`` (ninja) into torch's extension cache. The
+build is specialised to this CPU (``-march=native``), so the cache key includes a hash of
+the CPU's feature flags: a home directory shared by different machines never loads a
+binary built for another instruction set.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import threading
+from pathlib import Path
+
+log = logging.getLogger("gassidy.render")
+
+_SOURCE = Path(__file__).with_name("rasterizer.cpp")
+_lock = threading.Lock()
+_module = None
+_error: str | None = None
+
+
+def _cpu_tag() -> str:
+    flags = platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags += line
+                break
+    except OSError:
+        pass
+    digest = hashlib.sha1(flags.encode() + _SOURCE.read_bytes()).hexdigest()[:10]
+    return digest
+
+
+def load_extension():
+    """The compiled module, or raise RuntimeError saying why it cannot be built."""
+    global _module, _error
+    with _lock:
+        if _module is not None:
+            return _module
+        if _error is not None:
+            raise RuntimeError(_error)
+        compiler = os.environ.get("CXX", "c++")
+        if shutil.which(compiler) is None:
+            _error = (
+                f"no C++ compiler found ({compiler!r} is not on PATH); the CPU rasterizer needs one "
+                "(e.g. `apt-get install g++`). Falling back to the slow reference renderer."
+            )
+            raise RuntimeError(_error)
+        try:
+            from torch.utils.cpp_extension import load
+
+            log.info("building the CPU rasterizer (first use only, ~1 min)...")
+            _module = load(
+                name=f"gassidy_cpu_raster_{_cpu_tag()}",
+                sources=[str(_SOURCE)],
+                extra_cflags=["-O3", "-march=native", "-fopenmp", "-fno-math-errno"],
+                extra_ldflags=["-fopenmp"],
+                verbose=False,
+            )
+        except Exception as exc:  # compiler errors, missing headers, ninja absent
+            _error = f"could not build the CPU rasterizer ({type(exc).__name__}: {exc})"
+            raise RuntimeError(_error) from exc
+        return _module
+
+
+def available() -> bool:
+    try:
+        load_extension()
+        return True
+    except RuntimeError:
+        return False
