@@ -101,32 +101,30 @@ def render(
     if not torch.isfinite(viewmat).all():
         raise ValueError("render: the camera pose (viewmat) is not finite")
 
-    finite = (
-        torch.isfinite(means).all(1) & torch.isfinite(quats).all(1) & torch.isfinite(log_scales).all(1)
-        & torch.isfinite(colors).all(1) & torch.isfinite(opacity_logits) & (quats.detach().norm(dim=1) > 0)
-    )
-    n_rejected = int(N - finite.sum()) if N else 0
-    if n_rejected:
-        _warn_once("nonfinite", f"render: dropped {n_rejected} Gaussians with non-finite parameters")
-        keep = finite.nonzero().squeeze(1)
-        means, quats, log_scales = means[keep], quats[keep], log_scales[keep]
-        colors, opacity_logits = colors[keep], opacity_logits[keep]
-
     backend = resolve_backend(settings.backend, means.device)
     if backend == "cpu":
+        # The kernel checks every parameter while projecting (cheaper than here).
         from gassidy_core.render.cpu_backend import rasterize_cpu
 
         raw: RawRender = rasterize_cpu(means, quats, log_scales, colors, opacity_logits, viewmat, intrinsics, settings)
-    elif backend == "gsplat":
-        raw = _gsplat.rasterize_gsplat(means, quats, log_scales, colors, opacity_logits, viewmat, intrinsics, settings)
+        counts, n_rejected = raw.visible_counts, raw.n_rejected
     else:
-        raw = rasterize_reference(means, quats, log_scales, colors, opacity_logits, viewmat, intrinsics, settings)
-
-    counts = raw.visible_counts
+        finite = (
+            torch.isfinite(means).all(1) & torch.isfinite(quats).all(1) & torch.isfinite(log_scales).all(1)
+            & torch.isfinite(colors).all(1) & torch.isfinite(opacity_logits) & (quats.detach().norm(dim=1) > 0)
+        )
+        n_rejected = int(N - finite.sum()) if N else 0
+        if n_rejected:
+            keep = finite.nonzero().squeeze(1)
+            means, quats, log_scales = means[keep], quats[keep], log_scales[keep]
+            colors, opacity_logits = colors[keep], opacity_logits[keep]
+        rasterize = _gsplat.rasterize_gsplat if backend == "gsplat" else rasterize_reference
+        raw = rasterize(means, quats, log_scales, colors, opacity_logits, viewmat, intrinsics, settings)
+        counts = raw.visible_counts
+        if n_rejected:
+            counts = torch.zeros(N, dtype=torch.int32, device=counts.device).index_copy_(0, keep, counts)
     if n_rejected:
-        full = torch.zeros(N, dtype=torch.int32, device=counts.device)
-        full[keep] = counts
-        counts = full
+        _warn_once("nonfinite", f"render: dropped {n_rejected} Gaussians with non-finite parameters")
     # Expected depth; the clamp keeps the division stable where almost nothing was rendered.
     depth = torch.where(raw.alpha > 1e-4, raw.depth_acc / raw.alpha.clamp_min(1e-4), torch.zeros_like(raw.alpha))
     return RenderOutput(raw.color, depth, raw.alpha, counts, backend, n_rejected)

@@ -13,16 +13,16 @@ class _RasterizeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, log_scales, colors, opacity_logits, viewmat, cam_args):
         ext = load_extension()
-        (color, depth_acc, alpha, counts, proj, tile_offsets, isect_gauss, final_T, last) = ext.forward(
+        (color, depth_acc, alpha, counts, proj, tile_offsets, isect_gauss, final_T, last, rejected) = ext.forward(
             means, quats, log_scales, colors, opacity_logits, viewmat, *cam_args
         )
         ctx.cam_args = cam_args
         ctx.save_for_backward(means, quats, log_scales, viewmat, proj, tile_offsets, isect_gauss, final_T, last)
-        ctx.mark_non_differentiable(counts)
-        return color, depth_acc, alpha, counts
+        ctx.mark_non_differentiable(counts, rejected)
+        return color, depth_acc, alpha, counts, rejected
 
     @staticmethod
-    def backward(ctx, grad_color, grad_depth, grad_alpha, _grad_counts):
+    def backward(ctx, grad_color, grad_depth, grad_alpha, _grad_counts, _grad_rejected):
         means, quats, log_scales, viewmat, proj, tile_offsets, isect_gauss, final_T, last = ctx.saved_tensors
         H, W = final_T.shape
 
@@ -61,12 +61,13 @@ def rasterize_cpu(
     settings: RenderSettings,
 ) -> RawRender:
     """Render with the compiled kernel (float32; inputs of other dtypes are converted and
-    gradients flow back through the conversion)."""
+    gradients flow back through the conversion). Gaussians with a non-finite parameter or
+    a zero quaternion are skipped by the kernel and counted in ``n_rejected``."""
     cam_args = (
         float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
         int(intrinsics.width), int(intrinsics.height), float(settings.near_m), float(settings.eps2d),
         list(clamp_limits(intrinsics)), [float(v) for v in settings.background],
     )
     args = [t.float().contiguous() for t in (means, quats, log_scales, colors, opacity_logits, viewmat)]
-    color, depth_acc, alpha, counts = _RasterizeCPU.apply(*args, cam_args)
-    return RawRender(color, depth_acc, alpha, counts)
+    color, depth_acc, alpha, counts, rejected = _RasterizeCPU.apply(*args, cam_args)
+    return RawRender(color, depth_acc, alpha, counts, int(rejected[0]))

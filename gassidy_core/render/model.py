@@ -57,6 +57,7 @@ class RawRender:
     depth_acc: Tensor        # [H, W]  sum of w_i z_i (not normalised)
     alpha: Tensor            # [H, W]  sum of w_i
     visible_counts: Tensor   # [N] int32
+    n_rejected: int = 0      # Gaussians the backend skipped for non-finite parameters
 
 
 def clamp_limits(intr: Intrinsics) -> tuple[float, float, float, float]:

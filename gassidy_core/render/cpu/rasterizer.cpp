@@ -76,8 +76,18 @@ typedef int32_t vi __attribute__((vector_size(TILE * sizeof(int32_t))));
 
 inline vf splat(float x) { return vf{} + x; }
 inline vi splat_i(int32_t x) { return vi{} + x; }
-inline float hsum(vf v) { float s = 0.0f; for (int j = 0; j < TILE; ++j) s += v[j]; return s; }
-inline int32_t hsum_i(vi v) { int32_t s = 0; for (int j = 0; j < TILE; ++j) s += v[j]; return s; }
+// Horizontal sums as a tree of half-vector adds (a scalar 16-lane loop here cost more than
+// the compositing itself at low resolution, where Gaussians cover few rows per tile).
+template <typename V, typename E>
+inline E hsum_tree(V v) {
+  typedef E v8 __attribute__((vector_size(8 * sizeof(E))));
+  typedef E v4 __attribute__((vector_size(4 * sizeof(E))));
+  v8 a = __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7) + __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15);
+  v4 b = __builtin_shufflevector(a, a, 0, 1, 2, 3) + __builtin_shufflevector(a, a, 4, 5, 6, 7);
+  return (b[0] + b[2]) + (b[1] + b[3]);
+}
+inline float hsum(vf v) { return hsum_tree<vf, float>(v); }
+inline int32_t hsum_i(vi v) { return hsum_tree<vi, int32_t>(v); }
 
 inline vf vexp(vf x) {
   // exp for x in [-30, 0]: 2^n * p(r) with Cephes' expf polynomial (~1 ulp). For t <= 0,
@@ -181,12 +191,28 @@ inline void for_each_tile(const float* P, const Camera& cam, int tiles_x, F&& f)
 // ---------------------------------------------------------------------------------------
 // Projection
 // ---------------------------------------------------------------------------------------
-void project_forward(const float* means, const float* quats, const float* log_scales, const float* colors,
-                     const float* opac_logits, const float* V, const Camera& cam, int64_t N, float* proj) {
-#pragma omp parallel for schedule(static) num_threads(num_threads())
+// Returns the number of Gaussians rejected for a non-finite parameter or a zero quaternion;
+// they are marked invalid (no pixels, zero gradients) rather than poisoning the image.
+int64_t project_forward(const float* means, const float* quats, const float* log_scales, const float* colors,
+                        const float* opac_logits, const float* V, const Camera& cam, int64_t N, float* proj) {
+  int64_t n_rejected = 0;
+#pragma omp parallel for schedule(static) num_threads(num_threads()) reduction(+ : n_rejected)
   for (int64_t i = 0; i < N; ++i) {
     float* P = proj + i * P_STRIDE;
     std::fill(P, P + P_STRIDE, 0.0f);
+    bool finite = std::isfinite(opac_logits[i]);
+    float qn2 = 0.0f;
+    for (int k = 0; k < 3; ++k)
+      finite = finite && std::isfinite(means[3 * i + k]) && std::isfinite(log_scales[3 * i + k]) &&
+               std::isfinite(colors[3 * i + k]);
+    for (int k = 0; k < 4; ++k) {
+      finite = finite && std::isfinite(quats[4 * i + k]);
+      qn2 += quats[4 * i + k] * quats[4 * i + k];
+    }
+    if (!finite || !(qn2 > 0.0f) || !std::isfinite(qn2)) {
+      ++n_rejected;
+      continue;
+    }
     const float* mu = means + 3 * i;
     float px = V[0] * mu[0] + V[1] * mu[1] + V[2] * mu[2] + V[3];
     float py = V[4] * mu[0] + V[5] * mu[1] + V[6] * mu[2] + V[7];
@@ -242,6 +268,7 @@ void project_forward(const float* means, const float* quats, const float* log_sc
     P[P_QB] = qb;
     P[P_VALID] = 1.0f;
   }
+  return n_rejected;
 }
 
 // ---------------------------------------------------------------------------------------
@@ -258,10 +285,27 @@ Bins bin_gaussians(const float* proj, int64_t N, const Camera& cam, int tiles_x,
   order.reserve(N);
   for (int64_t i = 0; i < N; ++i)
     if (proj[i * P_STRIDE + P_VALID] > 0.0f) order.push_back((int32_t)i);
-  std::stable_sort(order.begin(), order.end(), [&](int32_t l, int32_t r) {
-    return proj[(int64_t)l * P_STRIDE + P_Z] < proj[(int64_t)r * P_STRIDE + P_Z];
-  });
   const int64_t M = (int64_t)order.size();
+  // Front-to-back order: LSD radix sort on the depth's float bits (z > 0, so the bit
+  // patterns sort like the values), 4 passes of 8 bits; stable, so ties keep index order.
+  if (M > 1) {
+    std::vector<uint32_t> key(M), key_tmp(M);
+    std::vector<int32_t> tmp(M);
+    for (int64_t k = 0; k < M; ++k) std::memcpy(&key[k], &proj[(int64_t)order[k] * P_STRIDE + P_Z], sizeof(uint32_t));
+    for (int shift = 0; shift < 32; shift += 8) {
+      int64_t hist[257] = {0};
+      for (int64_t k = 0; k < M; ++k) hist[((key[k] >> shift) & 0xFF) + 1]++;
+      if (hist[((key[0] >> shift) & 0xFF) + 1] == M) continue;  // all equal in this byte
+      for (int b = 0; b < 256; ++b) hist[b + 1] += hist[b];
+      for (int64_t k = 0; k < M; ++k) {
+        const int64_t dst = hist[(key[k] >> shift) & 0xFF]++;
+        tmp[dst] = order[k];
+        key_tmp[dst] = key[k];
+      }
+      order.swap(tmp);
+      key.swap(key_tmp);
+    }
+  }
   // Pass 1 (parallel): tiles per Gaussian. Pass 2 (parallel): the tile ids themselves.
   std::vector<int64_t> per_g(M + 1, 0);
 #pragma omp parallel for schedule(dynamic, 256) num_threads(num_threads())
@@ -319,7 +363,7 @@ std::vector<torch::Tensor> forward(torch::Tensor means, torch::Tensor quats, tor
 
   PhaseTimer timer;
   torch::Tensor proj = torch::empty({N, (int64_t)P_STRIDE}, f32);
-  project_forward(means.data_ptr<float>(), quats.data_ptr<float>(), log_scales.data_ptr<float>(),
+  const int64_t n_rejected = project_forward(means.data_ptr<float>(), quats.data_ptr<float>(), log_scales.data_ptr<float>(),
                   colors.data_ptr<float>(), opac_logits.data_ptr<float>(), viewmat.data_ptr<float>(), cam, N,
                   proj.data_ptr<float>());
   const float* PJ = proj.data_ptr<float>();
@@ -410,7 +454,8 @@ std::vector<torch::Tensor> forward(torch::Tensor means, torch::Tensor quats, tor
   torch::Tensor isect_gauss = torch::from_blob(bins.isect_gauss.data(), {n_isect}, i32).clone();
   timer.lap("finish");
   if (timer.on) std::fprintf(stderr, "[raster] %lld intersections, %lld processed, %lld rows, %lld Gaussians\n", (long long)n_isect, (long long)entries_done, (long long)rows_done, (long long)N);
-  return {color, depth, alpha, counts, proj, tile_offsets, isect_gauss, final_T, last};
+  torch::Tensor rejected = torch::full({1}, n_rejected, torch::TensorOptions().dtype(torch::kInt64));
+  return {color, depth, alpha, counts, proj, tile_offsets, isect_gauss, final_T, last, rejected};
 }
 
 // ---------------------------------------------------------------------------------------
