@@ -59,7 +59,8 @@ class TumWriter:
         T = f.gt_pose_c2w
         q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x, y, z, w
         q = -q if q[3] < 0 else q  # same rotation; qw >= 0 reads more easily
-        self._gt.write(f"{ts} " + " ".join(f"{v:.6f}" for v in (*T[:3, 3], *q)) + "\n")
+        # 9 decimals: the read-back pose matches the exact one to ~1e-9 (6 gave ~1e-6)
+        self._gt.write(f"{ts} " + " ".join(f"{v:.9f}" for v in (*T[:3, 3], *q)) + "\n")
         for fh in (self._rgb, self._depth, self._gt):
             fh.flush()  # a crash loses nothing already written
         self.labels[ts] = sf.label
