@@ -409,3 +409,56 @@ def test_segment_command_bad_path(tmp_path, capsys):
     assert args.func(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "none" in err and "rgb.txt" in err
+
+
+# ----------------------------------------------------------------------------- ground truth
+
+def test_ground_truth_segmenter_returns_synthetic_instances():
+    from gassidy_core.data.synthetic import generate_sequence
+    from gassidy_core.segmentation import GroundTruthSegmenter
+
+    seq = generate_sequence("walking", n_frames=2, width=64, height=48, seed=1)
+    seg = GroundTruthSegmenter()
+    for f in seq.frames:
+        got = seg.segment(f)
+        want = f.extras["instances"]
+        assert [(g.id, g.class_name, g.score) for g in got] == [(w.id, w.class_name, 1.0) for w in want]
+        assert got and all(np.array_equal(g.mask, w.mask) for g, w in zip(got, want))
+        ids = f.extras["instance_ids"]
+        assert all(np.array_equal(g.mask, ids == g.id) for g in got)
+    only = GroundTruthSegmenter(classes=["chair"]).segment(seq.frames[0])
+    assert {g.class_name for g in only} == {"chair"}
+
+
+def test_ground_truth_segmenter_resizes_to_frame():
+    from gassidy_core.segmentation import GroundTruthSegmenter
+
+    big = box(8, 8, 40, 30, h=96, w=128)
+    tiny = np.zeros((96, 128), bool)
+    tiny[1, 1] = True  # lost in a 2x nearest-neighbour downscale
+    frame = make_frame("a")
+    frame.extras["instances"] = [Instance(3, "person", 1.0, big), Instance(4, "cup", 1.0, tiny)]
+    got = GroundTruthSegmenter().segment(frame)
+    assert [g.id for g in got] == [3]
+    np.testing.assert_array_equal(got[0].mask, box(4, 4, 20, 15))
+
+
+def test_ground_truth_segmenter_without_masks_logs_once(caplog):
+    from gassidy_core.segmentation import GroundTruthSegmenter
+
+    seg = GroundTruthSegmenter()
+    with caplog.at_level(logging.WARNING, logger="gassidy.segmentation"):
+        assert seg.segment(make_frame("a")) == []
+        assert seg.segment(make_frame("b")) == []
+    msgs = [r.getMessage() for r in caplog.records if r.name == "gassidy.segmentation"]
+    assert len(msgs) == 1 and "no ground-truth masks" in msgs[0]
+
+
+def test_factory_ground_truth(tmp_path):
+    from gassidy_core.segmentation import GroundTruthSegmenter
+
+    for name in ("ground_truth", "gt", "GT"):
+        assert isinstance(make_segmenter(name, None), GroundTruthSegmenter)
+    assert make_segmenter("gt", None, classes="person").classes == {"person"}
+    with pytest.raises(SegmentationError, match="not both"):
+        make_segmenter("gt", str(tmp_path))

@@ -6,6 +6,7 @@ Backends with optional dependencies (LiteRT, Ultralytics) are imported lazily by
 from gassidy_core.segmentation.association import MaskAssociator, TrackingSegmenter, mask_iou_matrix
 from gassidy_core.segmentation.base import Instance, Segmenter
 from gassidy_core.segmentation.factory import make_segmenter
+from gassidy_core.segmentation.ground_truth import GroundTruthSegmenter
 from gassidy_core.segmentation.mask_folder import MaskFolderSegmenter, MaskFolderWriter
 
 __all__ = [
@@ -16,5 +17,6 @@ __all__ = [
     "mask_iou_matrix",
     "MaskFolderSegmenter",
     "MaskFolderWriter",
+    "GroundTruthSegmenter",
     "make_segmenter",
 ]

@@ -6,6 +6,8 @@ from pathlib import Path
 from gassidy_core.errors import SegmentationError
 from gassidy_core.segmentation.base import Segmenter
 
+GROUND_TRUTH_NAMES = ("ground_truth", "gt")
+
 
 def parse_classes(classes) -> list[str] | None:
     """"person,chair" or ["person", "chair"] -> ["person", "chair"]; empty/None -> None."""
@@ -35,7 +37,9 @@ def make_segmenter(
 
     ``*.tflite`` -> LiteRT YOLO-seg wrapped in IoU+class association (``assoc_iou``,
     ``max_age``); ``*.pt`` / ``*.onnx`` -> Ultralytics YOLO-seg with its tracker; a folder
-    (``masks_dir``, or a folder given as ``seg_model``) -> the mask folder reader.
+    (``masks_dir``, or a folder given as ``seg_model``) -> the mask folder reader;
+    ``"ground_truth"`` / ``"gt"`` -> the synthetic scene's exact instances (a folder of that
+    name is then given as ``./gt``).
     ``classes``: names to keep ("person,chair" or a list); ``conf``/``iou``: detection
     confidence and NMS IoU; ``threads``: LiteRT threads.
     """
@@ -45,6 +49,10 @@ def make_segmenter(
         )
     if not seg_model and not masks_dir:
         return None
+    if seg_model and str(seg_model).strip().lower() in GROUND_TRUTH_NAMES:
+        from gassidy_core.segmentation.ground_truth import GroundTruthSegmenter
+
+        return GroundTruthSegmenter(classes=parse_classes(classes))
     names = parse_classes(classes)
     if masks_dir or Path(seg_model).is_dir():
         from gassidy_core.segmentation.mask_folder import MaskFolderSegmenter
