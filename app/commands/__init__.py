@@ -4,5 +4,7 @@ A module's ``register`` adds its parser and sets ``func`` (args -> exit code) as
 """
 
 COMMAND_MODULES = [
+    "app.commands.segment",
     "app.commands.render_demo",
+    "app.commands.synth",
 ]
