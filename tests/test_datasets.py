@@ -317,6 +317,20 @@ def test_bonn_folder_uses_bonn_camera_and_corrected_gt(tmp_path):
     np.testing.assert_allclose(ds.gt_trajectory().poses_c2w[0], ds[0].gt_pose_c2w, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", ["my_bonn_recording", "rgbd_dataset_freiburg1_mine"])
+def test_calibration_file_wins_over_the_folder_name(tmp_path, name):
+    # An own recording whose name happens to contain "bonn" or "freiburg1" must use its
+    # own calibration and get no BONN marker-to-camera pose correction.
+    ts = stamps(2)
+    gt = [[ts[0], 1.0, 2.0, 3.0, 0, 0, 0, 1], [ts[1], 1.0, 2.0, 3.0, 0, 0, 0, 1]]
+    root = make_seq(tmp_path / name, ts, ts, gt=gt)
+    ds = open_dataset(root)
+    assert not isinstance(ds, BonnDataset)
+    assert (ds.intrinsics.fx, ds.intrinsics.cx) == (K_SMALL["fx"], K_SMALL["cx"])
+    assert not ds.intrinsics.has_distortion
+    np.testing.assert_allclose(ds[0].gt_pose_c2w[:3, 3], [1.0, 2.0, 3.0], atol=1e-9)
+
+
 # ---------------------------------------------------------------------------------------
 # registry
 # ---------------------------------------------------------------------------------------

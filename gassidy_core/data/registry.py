@@ -73,7 +73,11 @@ def default_data_root(data_root: str | Path | None = None) -> Path:
 
 
 def _is_bonn(path: Path) -> bool:
-    return "bonn" in path.name.lower()
+    """A BONN RGB-D Dynamic folder: named like one and without a calibration file of its
+    own (own recordings carry intrinsics.json and get no marker-to-camera correction)."""
+    from gassidy_core.data.tum import find_intrinsics_file
+
+    return "bonn" in path.name.lower() and (not path.is_dir() or find_intrinsics_file(path) is None)
 
 
 def resolve(name_or_path: str | Path, data_root: str | Path | None = None) -> Path:
@@ -105,8 +109,9 @@ def resolve(name_or_path: str | Path, data_root: str | Path | None = None) -> Pa
 
 def open_dataset(name_or_path: str | Path, data_root: str | Path | None = None, **options) -> Dataset:
     """Open a sequence by short name (``tum/walk_xyz``, ``bonn/balloon``), official folder
-    name under the data root, or path. BONN loader for folders named ``*bonn*``, the TUM
-    loader otherwise (freiburg1/2/3 calibration by name, else ``intrinsics.json``/``.yaml``).
+    name under the data root, or path. BONN loader for folders named ``*bonn*`` without an
+    ``intrinsics.json``/``.yaml``, the TUM loader otherwise (calibration file if present,
+    else freiburg1/2/3 by name).
     ``options`` go to the loader: start, stride, max_frames, width, height, depth_scale, ...
     """
     text = str(name_or_path)

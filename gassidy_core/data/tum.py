@@ -363,9 +363,9 @@ def missing_folder_error(path: Path, kind: str = "TUM RGB-D", url: str = TUM_DOW
 class TUMDataset(Dataset):
     """A sequence in TUM RGB-D layout.
 
-    Intrinsics: ``intrinsics=`` if given; else by folder name (freiburg1/2/3: TUM's
-    calibration); else ``intrinsics.json``/``.yaml`` beside the index files (DatasetError
-    naming the file and its keys when absent). Distorted cameras (fr1, fr2, any file with
+    Intrinsics: ``intrinsics=`` if given; else ``intrinsics.json``/``.yaml`` beside the
+    index files; else by folder name (freiburg1/2/3: TUM's calibration; DatasetError naming
+    the file and its keys when neither applies). Distorted cameras (fr1, fr2, any file with
     nonzero distortion) are undistorted with maps computed once (rgb bilinear, depth nearest,
     same camera matrix); frames then carry zero distortion.
 
@@ -469,10 +469,14 @@ class TUMDataset(Dataset):
     def _choose_intrinsics(self, given: Intrinsics | None) -> tuple[Intrinsics, float | None]:
         if given is not None:
             return given, None
+        # A calibration file beside the images is explicit; a folder name is a guess
+        # (a user's "bonn_test" recording is not a BONN camera), so the file wins.
+        f = find_intrinsics_file(self.root)
+        if f is not None:
+            return read_intrinsics_file(f)
         named = self._named_intrinsics()
         if named is not None:
             return named, None
-        f = find_intrinsics_file(self.root)
         if f is None:
             raise DatasetError(
                 f"{self.root}: camera unknown: the folder name names no known camera "
