@@ -46,48 +46,101 @@ SCENES = {
 }
 
 
+def threshold_margin(params, viewmat, intr=INTR) -> float:
+    """Smallest relative distance, over all (pixel, Gaussian) pairs, of the alpha to the
+    1/255 threshold and the 0.99 clamp, and of the transmittance to the 1e-4 stop (float64).
+
+    The render is discontinuous there, so two float32 implementations may legitimately
+    disagree on a pair closer than float32 rounding; the comparisons below use scenes
+    whose margin is well above that."""
+    from gassidy_core.render.model import ALPHA_MAX, ALPHA_MIN, TRANSMITTANCE_MIN
+    from gassidy_core.render.reference import project
+
+    m, q, s, _, o = [p.double() for p in params]
+    mean2d, cov2d, z, valid = project(m, q, s, viewmat.double(), intr, RenderSettings())
+    conic = torch.linalg.inv(cov2d[valid])
+    order = torch.argsort(z[valid])
+    ys, xs = torch.meshgrid(torch.arange(intr.height), torch.arange(intr.width), indexing="ij")
+    d = torch.stack([xs, ys], -1).reshape(-1, 1, 2).double() - mean2d[valid][order][None]
+    power = -0.5 * torch.einsum("pni,nij,pnj->pn", d, conic[order], d)
+    raw = torch.sigmoid(o[valid][order]) * torch.exp(power)
+    margin = min(((raw - ALPHA_MIN).abs() / ALPHA_MIN).min().item(), ((raw - ALPHA_MAX).abs() / ALPHA_MAX).min().item())
+    alpha = torch.where(raw >= ALPHA_MIN, raw.clamp(max=ALPHA_MAX), torch.zeros_like(raw))
+    T = torch.cumprod(1 - alpha, 1)
+    return min(margin, ((T - TRANSMITTANCE_MIN).abs() / TRANSMITTANCE_MIN).min().item())
+
+
 def _render_both(params, viewmat, intr=INTR, background=(0.2, 0.5, 0.1)):
+    """The CPU kernel (float32) and the reference in float64: the gradients' truth, so the
+    comparison measures the kernel's error, not the reference's float32 rounding."""
     out = {}
     grads = {}
     weights = torch.Generator().manual_seed(99)
-    wc = torch.rand(intr.height, intr.width, 3, generator=weights)
-    wd = torch.rand(intr.height, intr.width, generator=weights)
-    wa = torch.rand(intr.height, intr.width, generator=weights)
-    for backend in ("cpu", "reference"):
-        leaves = [p.clone().requires_grad_(True) for p in params] + [viewmat.clone().requires_grad_(True)]
+    wc = torch.rand(intr.height, intr.width, 3, generator=weights, dtype=torch.float64)
+    wd = torch.rand(intr.height, intr.width, generator=weights, dtype=torch.float64)
+    wa = torch.rand(intr.height, intr.width, generator=weights, dtype=torch.float64)
+    for backend, dtype in (("cpu", torch.float32), ("reference", torch.float64)):
+        leaves = [p.to(dtype).clone().requires_grad_(True) for p in params]
+        leaves.append(viewmat.to(dtype).clone().requires_grad_(True))
         o = render(*leaves, intr, RenderSettings(backend=backend, background=background))
-        loss = (o.color * wc).sum() + (o.depth * o.alpha * wd).sum() + (o.alpha * wa).sum()
+        loss = (o.color * wc.to(dtype)).sum() + (o.depth * o.alpha * wd.to(dtype)).sum() + (o.alpha * wa.to(dtype)).sum()
         loss.backward()
         out[backend] = o
-        grads[backend] = [leaf.grad for leaf in leaves]
+        grads[backend] = [leaf.grad.double() for leaf in leaves]
     return out, grads
+
+
+def assert_images_close(cpu, ref):
+    torch.testing.assert_close(cpu.color.double(), ref.color, atol=1e-5, rtol=0)
+    torch.testing.assert_close(cpu.alpha.double(), ref.alpha, atol=1e-5, rtol=0)
+    torch.testing.assert_close(cpu.depth.double(), ref.depth, atol=1e-5, rtol=1e-5)
+    assert torch.equal(cpu.visible_counts, ref.visible_counts)
+
+
+def assert_grads_close(g_cpu_list, g_ref_list, skip=()):
+    labels = ["means", "quats", "log_scales", "colors", "opacity", "viewmat"]
+    for label, g_cpu, g_ref in zip(labels, g_cpu_list, g_ref_list):
+        if label in skip:
+            continue
+        assert g_ref.norm() > 0, label
+        rel = ((g_cpu - g_ref).norm() / g_ref.norm()).item()
+        assert rel < 1e-4, f"{label}: relative gradient error {rel:.2e}"
+
+
+# Fixed seeds (never hash(): Python randomises string hashes per process), each checked
+# by the test to keep every pixel away from the render's discontinuities.
+SCENE_SEEDS = {name: 100 for name in SCENES}
 
 
 @needs_cpu_kernel
 @pytest.mark.parametrize("name", sorted(SCENES))
 def test_cpu_kernel_matches_reference(name):
-    params = random_scene(250, seed=hash(name) % 1000, **SCENES[name])
-    out, grads = _render_both(params, pose())
-    cpu, ref = out["cpu"], out["reference"]
-    assert cpu.backend == "cpu" and ref.backend == "reference"
-    torch.testing.assert_close(cpu.color, ref.color, atol=1e-5, rtol=0)
-    torch.testing.assert_close(cpu.alpha, ref.alpha, atol=1e-5, rtol=0)
-    torch.testing.assert_close(cpu.depth, ref.depth, atol=1e-5, rtol=1e-5)
-    assert torch.equal(cpu.visible_counts, ref.visible_counts)
-    for label, g_cpu, g_ref in zip(["means", "quats", "log_scales", "colors", "opacity", "viewmat"],
-                                   grads["cpu"], grads["reference"]):
-        if label == "quats" and name == "isotropic":
-            # Equal scales: the covariance does not depend on the rotation, so the true
-            # gradient is 0 and both backends must give (float32) noise only.
-            floor = 1e-5 * grads["reference"][0].norm()
-            assert g_cpu.norm() < floor and g_ref.norm() < floor
-            continue
-        scale = g_ref.norm()
-        if scale == 0:
-            assert g_cpu.norm() == 0, label
-            continue
-        rel = ((g_cpu - g_ref).norm() / scale).item()
-        assert rel < 1e-4, f"{label}: relative gradient error {rel:.2e}"
+    params = random_scene(250, seed=SCENE_SEEDS[name], **SCENES[name])
+    viewmat = pose()
+    assert threshold_margin(params, viewmat) > 1e-5, "scene lies on a render discontinuity: pick another seed"
+    out, grads = _render_both(params, viewmat)
+    assert out["cpu"].backend == "cpu" and out["reference"].backend == "reference"
+    assert_images_close(out["cpu"], out["reference"])
+    if name == "isotropic":
+        # Equal scales: the covariance does not depend on the rotation, so the true
+        # quaternion gradient is 0 and the kernel's must be float32 noise only.
+        assert grads["cpu"][1].norm() < 1e-5 * grads["reference"][0].norm()
+        assert grads["reference"][1].norm() < 1e-9 * grads["reference"][0].norm()
+    assert_grads_close(grads["cpu"], grads["reference"], skip=("quats",) if name == "isotropic" else ())
+
+
+def test_threshold_margin_detects_a_pixel_on_the_alpha_threshold():
+    # One Gaussian whose alpha at pixel (40, 24) is 1/255: the precondition above must
+    # see it (the two backends may then disagree on that pixel, legitimately).
+    # On the optical axis the projected variance is exactly (f s / z)^2 + 0.3; the principal
+    # point is placed so that pixel 40 lies where the alpha falls to 1/255.
+    z, s, op = 2.0, 0.1, 0.5
+    var = (50.0 * s / z) ** 2 + 0.3
+    du = math.sqrt(2 * var * math.log(255 * op))  # op * exp(-du^2 / (2 var)) = 1/255
+    intr = Intrinsics(fx=50.0, fy=50.0, cx=40.0 - du, cy=24.0, width=64, height=48)
+    params = [torch.tensor([[0.0, 0.0, z]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), math.log(s)),
+              torch.ones(1, 3), torch.tensor([0.0])]
+    assert threshold_margin(params, torch.eye(4), intr) < 1e-6
 
 
 @needs_cpu_kernel
@@ -95,24 +148,21 @@ def test_cpu_kernel_non_square_image_and_partial_tiles():
     # 37 x 23 leaves partial tiles on both edges.
     intr = Intrinsics(fx=40.0, fy=41.0, cx=18.3, cy=11.1, width=37, height=23)
     params = random_scene(150, seed=5, aniso=0.6)
+    assert threshold_margin(params, pose(), intr) > 1e-5
     out, grads = _render_both(params, pose(), intr=intr)
-    torch.testing.assert_close(out["cpu"].color, out["reference"].color, atol=1e-5, rtol=0)
-    assert torch.equal(out["cpu"].visible_counts, out["reference"].visible_counts)
-    for g_cpu, g_ref in zip(grads["cpu"], grads["reference"]):
-        assert ((g_cpu - g_ref).norm() / g_ref.norm()).item() < 1e-4
+    assert_images_close(out["cpu"], out["reference"])
+    assert_grads_close(grads["cpu"], grads["reference"])
 
 
 @needs_cpu_kernel
 def test_cpu_kernel_early_termination_matches_reference():
     # Many nearly opaque layers: most pixels stop compositing after a few Gaussians.
-    params = random_scene(300, seed=3, spread=(0.2, 0.2, 1.0), opacity_mean=4.0, log_scale=-1.5)
+    params = random_scene(300, seed=4, spread=(0.2, 0.2, 1.0), opacity_mean=4.0, log_scale=-1.5)
+    assert threshold_margin(params, torch.eye(4)) > 1e-5
     out, grads = _render_both(params, torch.eye(4))
-    ref = out["reference"]
-    assert (ref.alpha > 0.999).float().mean() > 0.3  # the scene really is opaque
-    torch.testing.assert_close(out["cpu"].color, ref.color, atol=1e-5, rtol=0)
-    assert torch.equal(out["cpu"].visible_counts, ref.visible_counts)
-    for g_cpu, g_ref in zip(grads["cpu"], grads["reference"]):
-        assert ((g_cpu - g_ref).norm() / g_ref.norm()).item() < 1e-4
+    assert (out["reference"].alpha > 0.999).double().mean() > 0.3  # the scene really is opaque
+    assert_images_close(out["cpu"], out["reference"])
+    assert_grads_close(grads["cpu"], grads["reference"])
 
 
 @pytest.mark.parametrize("backend", ["cpu", "reference"])
