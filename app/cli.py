@@ -6,6 +6,7 @@ import importlib
 import sys
 
 from app.commands import COMMAND_MODULES
+from gassidy_core.errors import GassidyError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,6 +25,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
+    except GassidyError as exc:  # bad input: one clear line, no traceback
+        print(f"gassidy {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -4,7 +4,9 @@ A module's ``register`` adds its parser and sets ``func`` (args -> exit code) as
 """
 
 COMMAND_MODULES = [
-    "app.commands.segment",
     "app.commands.render_demo",
     "app.commands.synth",
+    "app.commands.segment",
+    "app.commands.config_cmd",
+    "app.commands.eval_cmd",
 ]

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import torch
 
+from app.commands.config_args import add_config_args, config_from_args
 from gassidy_core.data.synthetic import generate_sequence
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import backproject_depth, se3_inverse
@@ -34,8 +35,8 @@ def register(subparsers) -> None:
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--subsample", type=int, default=2, help="one Gaussian per N x N pixels (default: %(default)s)")
-    p.add_argument("--backend", default="auto", choices=["auto", "cpu", "reference", "gsplat"])
     p.add_argument("--seed", type=int, default=0)
+    add_config_args(p)  # the render section applies, e.g. --set render.backend=reference
     p.set_defaults(func=run)
 
 
@@ -70,6 +71,7 @@ def _depth_vis(depth: np.ndarray, max_m: float = 5.0) -> np.ndarray:
 
 
 def run(args) -> int:
+    cfg = config_from_args(args)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -77,7 +79,7 @@ def run(args) -> int:
     t_synth = time.perf_counter() - t0
     frame, nxt = seq.frames
     gmap = map_from_frame(frame, args.subsample)
-    settings = RenderSettings(backend=args.backend)
+    settings = RenderSettings.from_config(cfg.render)
     results = {"variant": args.variant, "width": args.width, "height": args.height, "gaussians": len(gmap),
                "synth_s": round(t_synth, 2)}
     panels = []

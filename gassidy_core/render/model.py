@@ -48,6 +48,12 @@ class RenderSettings:
         if self.backend not in ("auto", "cpu", "reference", "gsplat"):
             raise ValueError(f"unknown render backend {self.backend!r}: use auto, cpu, reference or gsplat")
 
+    @classmethod
+    def from_config(cls, render_cfg) -> "RenderSettings":
+        """From the ``render`` section of :class:`gassidy_core.config.GassidyConfig`."""
+        return cls(near_m=render_cfg.near_m, eps2d=render_cfg.eps2d,
+                   background=tuple(float(v) for v in render_cfg.background), backend=render_cfg.backend)
+
 
 @dataclass
 class RawRender:
