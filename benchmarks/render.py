@@ -5,6 +5,7 @@ pose only).
     python benchmarks/render.py                 # full table (a few minutes)
     python benchmarks/render.py --quick         # CPU kernel, N = 30k, 320x240 + 160x120
     python benchmarks/render.py --json out.json
+    python benchmarks/render.py --profile       # kernel phases of a tracking iteration
 
 Scenes: N random anisotropic Gaussians in front of a TUM-fr3-like camera, 2-4 m deep,
 their size chosen so that about 25 alpha >= 1/255 footprints overlap each pixel at every N.
@@ -151,7 +152,9 @@ def plan(quick: bool) -> list[tuple[str, str, int, int, int]]:
             ("cpu", "track_iter", 30000, w, h) for w, h in SIZES[1:]
         ]
     jobs = [("cpu", "render", n, w, h) for n in (10000, 30000, 100000) for w, h in SIZES]
-    jobs += [("reference", "render", 10000, 160, 120), ("reference", "render", 10000, 320, 240)]
+    # The dense reference is O(pixels x N) in time and memory (2.3 GB at 160x120, N=10k;
+    # ~9 GB at 320x240), so it is measured at the smallest size only.
+    jobs += [("reference", "render", 10000, 160, 120)]
     jobs += [("cpu", "track_iter", 30000, w, h) for w, h in SIZES[1:]]
     return jobs
 
@@ -172,11 +175,41 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads)"
 
 
+PHASES = ["project", "bin", "rasterize", "raster backward", "reduce", "project backward"]
+
+
+def profile_phases(repeats: int) -> int:
+    """Median per-phase times printed by the kernel (GASSIDY_RASTER_PROFILE=1)."""
+    import os
+
+    env = dict(os.environ, GASSIDY_RASTER_PROFILE="1")
+    table = {}
+    for w, h in SIZES[::-1]:
+        cmd = [sys.executable, __file__, "--repeats", str(repeats), "--_one", "cpu", "track_iter", "30000", str(w), str(h)]
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if res.returncode != 0:
+            print(res.stderr, file=sys.stderr)
+            return 1
+        times: dict[str, list[float]] = {k: [] for k in PHASES}
+        for line in res.stderr.splitlines():
+            if line.startswith("[raster]") and line.rstrip().endswith("ms"):
+                name, ms = line[len("[raster]"):].rsplit(None, 2)[0].strip(), float(line.split()[-2])
+                if name in times:
+                    times[name].append(ms)
+        table[f"{w}x{h}"] = {k: statistics.median(v) for k, v in times.items() if v}
+    print(f"{'phase (ms)':<20}" + "".join(f"{k:>10}" for k in table))
+    for phase in PHASES:
+        print(f"{phase:<20}" + "".join(f"{table[k].get(phase, float('nan')):>10.2f}" for k in table))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="CPU kernel only, N=30k, 320x240 and 160x120")
     parser.add_argument("--json", type=Path, help="write the records to this JSON file")
     parser.add_argument("--repeats", type=int, default=7, help="timed runs per record (median reported)")
+    parser.add_argument("--profile", action="store_true",
+                        help="per-phase kernel times of a tracking iteration (N=30k) at each size")
     parser.add_argument("--_one", nargs=5, help=argparse.SUPPRESS)  # internal: run one record
     args = parser.parse_args(argv)
 
@@ -186,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     print(f"# machine: {machine()}")
+    if args.profile:
+        return profile_phases(args.repeats)
     print(f"{'backend':<10}{'kind':<12}{'N':>8}{'size':>10}{'fwd ms':>9}{'bwd ms':>9}{'sum ms':>9}{'peak MB':>9}{'contrib/px':>11}")
     records = []
     for backend, kind, n, w, h in plan(args.quick):
