@@ -25,7 +25,7 @@ __all__ = ["GaussianMap"]
 #: Fields optimised by the mapper, in a fixed order.
 FLOAT_FIELDS = ("means", "log_scales", "quats", "colors", "opacity_logits")
 #: Bookkeeping fields, int64, never optimised.
-ID_FIELDS = ("object_ids", "keyframe_ids")
+ID_FIELDS = ("object_ids", "keyframe_ids", "uids")
 #: Trailing shape of every field.
 FIELD_SHAPES: dict[str, tuple[int, ...]] = {
     "means": (3,),
@@ -35,6 +35,7 @@ FIELD_SHAPES: dict[str, tuple[int, ...]] = {
     "opacity_logits": (),
     "object_ids": (),
     "keyframe_ids": (),
+    "uids": (),
 }
 
 BACKGROUND_ID = 0
@@ -47,7 +48,10 @@ class GaussianMap:
     ``object_ids``: the persistent instance id of the object a Gaussian was created on
     (``BACKGROUND_ID`` = 0 for the static background), used to prune an object's
     Gaussians when it is judged dynamic. ``keyframe_ids``: index of the keyframe that
-    created the Gaussian (mapping windows and debugging).
+    created the Gaussian (mapping windows and debugging). ``uids``: a unique id per
+    Gaussian, assigned by the map (fresh ids for every :meth:`add`, never reused after
+    :meth:`prune`), so sets of Gaussians seen from different frames (keyframe
+    co-visibility) can be compared while the map grows and shrinks. Not stored in PLY.
     """
 
     means: Tensor           # [N, 3] world coordinates, metres
@@ -57,6 +61,12 @@ class GaussianMap:
     opacity_logits: Tensor  # [N]    logit of the opacity
     object_ids: Tensor      # [N]    int64, 0 = background
     keyframe_ids: Tensor    # [N]    int64
+    uids: Tensor | None = None  # [N] int64; None = assign 0..N-1
+
+    def __post_init__(self) -> None:
+        if self.uids is None:
+            self.uids = torch.arange(self.means.shape[0], dtype=torch.int64, device=self.means.device)
+        self._next_uid = int(self.uids.max()) + 1 if self.uids.numel() else 0
 
     # ------------------------------------------------------------------ construction
 
@@ -185,7 +195,9 @@ class GaussianMap:
     # ------------------------------------------------------------------ copies and edits
 
     def _map(self, fn) -> "GaussianMap":  # noqa: ANN001 - Tensor -> Tensor
-        return GaussianMap(**{name: fn(t) for name, t in self._tensors().items()})
+        copy = GaussianMap(**{name: fn(t) for name, t in self._tensors().items()})
+        copy._next_uid = self._next_uid  # a copy must not hand out uids this map already used
+        return copy
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "GaussianMap":
         """A map on ``device`` (and float fields cast to ``dtype``); ids stay int64."""
@@ -221,8 +233,13 @@ class GaussianMap:
         if other.dtype != self.dtype:
             raise ValueError(f"cannot add a {other.dtype} map to a {self.dtype} map")
         other.validate()
+        fresh = torch.arange(self._next_uid, self._next_uid + len(other), dtype=torch.int64, device=self.device)
+        self._next_uid += len(other)
         with torch.no_grad():
-            self._replace_tensors({name: torch.cat([t, getattr(other, name)], 0) for name, t in self._tensors().items()})
+            self._replace_tensors({
+                name: torch.cat([t, fresh if name == "uids" else getattr(other, name)], 0)
+                for name, t in self._tensors().items()
+            })
 
     def prune(self, mask: Tensor) -> int:
         """Remove the Gaussians where ``mask`` [N] bool is True, in place; returns how many."""

@@ -253,3 +253,20 @@ def test_not_a_ply(tmp_path: Path) -> None:
     (tmp_path / "junk.ply").write_text("hello")
     with pytest.raises(ValueError, match=r"junk\.ply"):
         load_ply(tmp_path / "junk.ply")
+
+
+def test_uids_are_unique_and_never_reused_after_prune_and_add() -> None:
+    pts = torch.rand(5, 3)
+    gmap = GaussianMap.from_points(pts, torch.rand(5, 3), torch.full((5,), 0.01), 0, keyframe_id=0)
+    assert gmap.uids.tolist() == [0, 1, 2, 3, 4]
+    removed = gmap.prune(torch.tensor([False, False, False, True, True]))
+    assert removed == 2 and gmap.uids.tolist() == [0, 1, 2]
+    new = GaussianMap.from_points(torch.rand(3, 3), torch.rand(3, 3), torch.full((3,), 0.01), 7, keyframe_id=1)
+    gmap.add(new)
+    # 3 and 4 were pruned: the new Gaussians get 5, 6, 7, not 3, 4, 5.
+    assert gmap.uids.tolist() == [0, 1, 2, 5, 6, 7]
+    copy = gmap.select(gmap.object_ids == 7)
+    assert copy.uids.tolist() == [5, 6, 7]
+    copy.add(new)
+    assert copy.uids.tolist() == [5, 6, 7, 8, 9, 10]
+    assert gmap.clone().uids.tolist() == gmap.uids.tolist()
