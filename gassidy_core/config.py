@@ -295,12 +295,16 @@ class TrackingConfig(_Section):
     coarse_iters: int = _field(
         40, "coarse-phase iterations K (background loss only; loss flows need >= 2 samples)", range=(2, None)
     )
-    fine_max_iters: int = _field(60, "iteration cap of the fine phase", range=(0, None))
+    fine_max_iters: int = _field(100, "iteration cap of the fine phase", range=(0, None))
     fine_tol: float = _field(
         1e-4, "the fine phase stops when the pose update norm falls below this", **_POSITIVE
     )
-    lr_rotation: float = _field(0.003, "learning rate of the rotation part of the pose update", **_POSITIVE)
-    lr_translation: float = _field(0.002, "learning rate of the translation part of the pose update", **_POSITIVE)
+    lr_rotation: float = _field(0.005, "learning rate of the rotation part of the pose update", **_POSITIVE)
+    lr_translation: float = _field(0.005, "learning rate of the translation part of the pose update", **_POSITIVE)
+    fine_lr_decay: float = _field(
+        0.97, "fine phase: learning rates shrink by this factor every iteration (1 = constant)",
+        range=(0, 1), closed=_LEFT_OPEN,
+    )
     constant_velocity: bool = _field(False, "start from a constant-velocity prediction instead of the previous pose")
     exposure: bool = _field(False, "optimise a per-frame affine exposure (brightness) correction")
     resolution_scale: float = _field(

@@ -78,7 +78,8 @@ def test_chained_inheritance_and_recursive_merge(tmp_path: Path) -> None:
     cfg = load_config(sub / "b.yaml")
     assert cfg.tracking.coarse_iters == 20  # child wins
     assert cfg.tracking.fine_max_iters == 5  # sibling key of the parent kept (recursive merge)
-    assert cfg.tracking.lr_rotation == 0.003  # from base
+    base = yaml.safe_load((CONFIG_DIR / "base.yaml").read_text())
+    assert cfg.tracking.lr_rotation == base["tracking"]["lr_rotation"]  # from base
 
 
 def test_inheritance_cycle_rejected(tmp_path: Path) -> None:
