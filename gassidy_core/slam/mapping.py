@@ -1,0 +1,187 @@
+"""Mapping: seeding Gaussians from keyframes and optimising them over a window (SPEC §3, §5).
+
+- :meth:`Mapper.initialize`: the first frame's valid pixels, down-sampled, become
+  isotropic Gaussians (scale from the point spacing at the median depth, identity
+  rotation, opacity 0.5), carrying the object id of their pixel; then
+  ``mapping.init_iters`` iterations on that frame.
+- :meth:`Mapper.add_keyframe`: prune every Gaussian whose object id is excluded now;
+  add Gaussians from the keyframe's valid, non-excluded pixels (1 in
+  ``downsample_keyframe``), and more densely (1 in ``downsample_first``) where the map
+  does not explain the view yet, so regions a dynamic object hid are filled in once
+  visible; optimise over
+  the window of recent keyframes with the loss of every excluded object's pixels masked
+  out, plus the scale regulariser; drop Gaussians whose opacity fell below
+  ``mapping.opacity_prune``.
+
+Camera poses are fixed here (tracking owns them). Deterministic: pixel sampling and the
+keyframe order use a generator seeded from the keyframe index.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from gassidy_core.camera import Intrinsics
+from gassidy_core.config import LossConfig, MappingConfig
+from gassidy_core.gaussians import GaussianMap
+from gassidy_core.geometry import backproject_depth, se3_inverse
+from gassidy_core.render import RenderSettings, render_map
+from gassidy_core.slam.losses import isotropic_scale_regulariser, masked_loss
+
+# A pixel is "explained" by the map when it renders opaque and at the right depth.
+EXPLAINED_ALPHA = 0.95
+EXPLAINED_DEPTH_FRAC = 0.05
+
+
+@dataclass
+class Keyframe:
+    """What mapping keeps of a keyframe (processing resolution)."""
+
+    index: int                  # 0-based keyframe count
+    frame: int                  # frame index in the sequence
+    rgb: Tensor                 # [H, W, 3] float in [0, 1]
+    depth_m: Tensor             # [H, W], 0 = invalid
+    id_image: Tensor            # [H, W] int64 object ids, 0 = background
+    T_w2c: Tensor               # [4, 4] float32, fixed
+    lam: float
+    excluded_ids: set[int] = field(default_factory=set)  # excluded when it was taken
+
+
+@dataclass
+class MappingStats:
+    n_new: int = 0
+    n_pruned_dynamic: int = 0
+    n_pruned_opacity: int = 0
+    iterations: int = 0
+    final_loss: float = float("nan")
+    time_ms: float = 0.0
+
+
+class Mapper:
+    def __init__(self, cfg: MappingConfig, loss_cfg: LossConfig, intrinsics: Intrinsics,
+                 render_settings: RenderSettings, seed: int = 0):
+        self.cfg = cfg
+        self.loss_cfg = loss_cfg
+        self.intrinsics = intrinsics
+        self.render_settings = render_settings
+        self.seed = seed
+        self.window: list[Keyframe] = []
+
+    # ------------------------------------------------------------------ seeding
+
+    def seed_gaussians(self, kf: Keyframe, factor: int, candidates: Tensor) -> GaussianMap:
+        """Gaussians at a random 1/``factor`` of the candidate pixels (at least one).
+
+        candidates: Tensor  # [H, W] bool
+        """
+        intr = self.intrinsics
+        idx = candidates.reshape(-1).nonzero().squeeze(1)
+        if idx.numel() == 0:
+            return GaussianMap.empty()
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + kf.index)
+        n = max(1, idx.numel() // factor)
+        pick = idx[torch.randperm(idx.numel(), generator=g)[:n]]
+        points_cam, _ = backproject_depth(kf.depth_m, intr)
+        pts_cam = points_cam[pick]
+        c2w = se3_inverse(kf.T_w2c.to(torch.float64)).to(torch.float32)
+        pts = pts_cam @ c2w[:3, :3].T + c2w[:3, 3]
+        colors = kf.rgb.reshape(-1, 3)[pick]
+        # One Gaussian per `factor` pixels: its footprint should span about sqrt(factor)
+        # pixels at its depth, i.e. sqrt(factor) * z / f metres (half of it as sigma).
+        z = pts_cam[:, 2]
+        scales = 0.5 * np.sqrt(factor) * z / intr.fx
+        return GaussianMap.from_points(pts, colors, scales, kf.id_image.reshape(-1)[pick], keyframe_id=kf.index)
+
+    def unexplained(self, gmap: GaussianMap, kf: Keyframe) -> Tensor:
+        """[H, W] bool: valid, non-excluded pixels the map does not render well yet."""
+        valid = kf.depth_m > 0
+        keep = valid & ~torch.isin(kf.id_image, torch.tensor(sorted(kf.excluded_ids), dtype=torch.int64))
+        if len(gmap) == 0:
+            return keep
+        with torch.no_grad():
+            out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
+        explained = (out.alpha > EXPLAINED_ALPHA) & ((out.depth - kf.depth_m).abs() < EXPLAINED_DEPTH_FRAC * kf.depth_m)
+        return keep & ~explained
+
+    # ------------------------------------------------------------------ optimisation
+
+    def _optimise(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
+                  rng: torch.Generator) -> float:
+        if iters == 0 or len(gmap) == 0:
+            return float("nan")
+        c = self.cfg
+        params = gmap.parameters()
+        for t in params.values():
+            t.requires_grad_(True)
+        optim = torch.optim.Adam([
+            {"params": [params["means"]], "lr": c.lr_means},
+            {"params": [params["colors"]], "lr": c.lr_colors},
+            {"params": [params["opacity_logits"]], "lr": c.lr_opacity},
+            {"params": [params["log_scales"]], "lr": c.lr_scales},
+            {"params": [params["quats"]], "lr": c.lr_rotations},
+        ])
+        newest = keyframes[-1]
+        loss_value = float("nan")
+        for it in range(iters):
+            # Alternate the newest keyframe with a random one of the window: the new
+            # region gets most updates, older views keep it consistent.
+            kf = newest if (it % 2 == 0 or len(keyframes) == 1) else keyframes[
+                int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
+            out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
+            loss = masked_loss(out.color, out.depth, kf.rgb, kf.depth_m, kf.lam, kf.id_image,
+                               exclude_ids=excluded_now | kf.excluded_ids)
+            loss = loss + c.scale_reg * isotropic_scale_regulariser(gmap.log_scales)
+            if not torch.isfinite(loss):
+                break  # keep the last finite state; the next keyframe tries again
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            loss_value = float(loss.detach())
+        for t in params.values():
+            t.requires_grad_(False)
+        with torch.no_grad():
+            gmap.quats.copy_(torch.nn.functional.normalize(gmap.quats, dim=1))
+        return loss_value
+
+    # ------------------------------------------------------------------ entry points
+
+    def initialize(self, gmap: GaussianMap, kf: Keyframe) -> MappingStats:
+        """Seed the empty map from the first frame and fit it (``init_iters``)."""
+        t0 = time.perf_counter()
+        self.window = [kf]
+        valid = (kf.depth_m > 0) & ~torch.isin(kf.id_image, torch.tensor(sorted(kf.excluded_ids), dtype=torch.int64))
+        new = self.seed_gaussians(kf, self.cfg.downsample_first, valid)
+        gmap.add(new)
+        rng = torch.Generator().manual_seed(self.seed)
+        loss = self._optimise(gmap, self.window, self.cfg.init_iters, kf.excluded_ids, rng)
+        pruned = self._prune_transparent(gmap)
+        return MappingStats(len(new), 0, pruned, self.cfg.init_iters, loss, (time.perf_counter() - t0) * 1e3)
+
+    def add_keyframe(self, gmap: GaussianMap, kf: Keyframe, excluded_now: set[int]) -> MappingStats:
+        """Prune excluded objects, add new Gaussians, optimise the window (SPEC §5)."""
+        t0 = time.perf_counter()
+        n_dyn = gmap.prune(gmap.select_objects(excluded_now)) if excluded_now else 0
+        # SPEC §5: Gaussians from the keyframe's valid, non-dynamic pixels (1 in
+        # downsample_keyframe); plus, where the map does not explain the view yet (new or
+        # disoccluded surface), the first frame's density, so such regions are covered.
+        keep = (kf.depth_m > 0) & ~torch.isin(kf.id_image, torch.tensor(sorted(excluded_now | kf.excluded_ids),
+                                                                          dtype=torch.int64))
+        todo = self.unexplained(gmap, kf) & keep
+        n_new = 0
+        for candidates, factor in ((keep, self.cfg.downsample_keyframe), (todo, self.cfg.downsample_first)):
+            if bool(candidates.any()):
+                new = self.seed_gaussians(kf, factor, candidates)
+                gmap.add(new)
+                n_new += len(new)
+        self.window = (self.window + [kf])[-self.cfg.window_size:]
+        rng = torch.Generator().manual_seed(self.seed * 7919 + kf.index)
+        loss = self._optimise(gmap, self.window, self.cfg.iters, excluded_now, rng)
+        pruned = self._prune_transparent(gmap)
+        return MappingStats(n_new, n_dyn, pruned, self.cfg.iters, loss, (time.perf_counter() - t0) * 1e3)
+
+    def _prune_transparent(self, gmap: GaussianMap) -> int:
+        return gmap.prune(gmap.opacities < self.cfg.opacity_prune) if len(gmap) else 0

@@ -1,0 +1,254 @@
+"""The per-frame loop (SPEC §4-§6): a frame and its instances in, a pose and decisions out.
+
+For each frame: adaptive lambda from the invalid-depth fraction -> coarse tracking on the
+background (recording every component's loss flow) -> GMM decision -> lifecycle table ->
+fine tracking on the background plus the objects let in -> keyframe test -> mapping on
+keyframes. Everything the outside world learns arrives as typed events on the bus
+(:mod:`gassidy_core.slam.events`); :meth:`SlamSystem.process` also returns the frame's
+:class:`FrameProcessed`.
+
+With ``slam.dynamic: false`` the same code runs as the static (GS-SLAM-style) baseline:
+instances are ignored, so there are no masks, no lifecycle and no pruning.
+
+Poses: the first frame defines the world (identity); trajectories are compared with
+ground truth after SE(3) alignment.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Iterable
+
+import numpy as np
+import torch
+
+from gassidy_core.camera import Intrinsics
+from gassidy_core.config import GassidyConfig
+from gassidy_core.data.frame import Frame
+from gassidy_core.gaussians import GaussianMap
+from gassidy_core.geometry import se3_inverse
+from gassidy_core.render import RenderOutput, RenderSettings, render_map
+from gassidy_core.segmentation.base import Instance
+from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify
+from gassidy_core.slam.events import EventBus, FrameProcessed, KeyframeAdded, ObjectDecision
+from gassidy_core.slam.keyframes import KeyframeSelector
+from gassidy_core.slam.losses import adaptive_lambda
+from gassidy_core.slam.mapping import Keyframe, Mapper
+from gassidy_core.slam.tracking import Tracker, make_tracking_frame
+
+log = logging.getLogger("gassidy.slam")
+
+ATE_EVERY = 10  # frames between running-ATE updates (an SVD over all poses so far)
+GHOST_ID = -1   # id-image value of pixels no loss may use (see SlamSystem._mask_ghosts)
+GHOST_ALPHA = 0.1
+
+
+def id_image_from_instances(instances: Iterable[Instance], shape: tuple[int, int]) -> np.ndarray:
+    """[H, W] int64 instance ids, 0 = background; later instances win where masks overlap."""
+    ids = np.zeros(shape, np.int64)
+    for inst in instances:
+        if inst.mask.shape != shape:
+            raise ValueError(f"instance {inst.id} mask has shape {inst.mask.shape}, the frame {shape}")
+        ids[inst.mask] = inst.id
+    return ids
+
+
+class SlamSystem:
+    def __init__(self, cfg: GassidyConfig, intrinsics: Intrinsics, bus: EventBus | None = None, gt_trajectory=None):
+        self.bus = bus or EventBus()
+        self.intrinsics = intrinsics
+        self.gt_trajectory = gt_trajectory
+        self.gaussians = GaussianMap.empty()
+        self.poses_c2w: list[np.ndarray] = []
+        self.timestamps: list[float] = []
+        self.class_names: dict[int, str] = {}
+        self.n_keyframes = 0
+        self._ate_cm: float | None = None
+        self.apply_config(cfg)
+        self.lifecycle = LifecycleTable(cfg.dynamics.static_frames_to_return)
+        self.selector = KeyframeSelector.from_config(cfg.keyframes)
+        self.mapper = Mapper(cfg.mapping, cfg.loss, intrinsics, self.render_settings, seed=cfg.dynamics.seed)
+        for key, on in (("mapping.threaded", cfg.mapping.threaded), ("tracking.exposure", cfg.tracking.exposure),
+                        ("tracking.pyramid_levels > 1", cfg.tracking.pyramid_levels > 1)):
+            if on:
+                log.warning("%s is not implemented yet; running without it", key)
+
+    def apply_config(self, cfg: GassidyConfig) -> None:
+        """Use ``cfg`` from the next frame on (theta, lambda range, iteration counts...)."""
+        self.cfg = cfg
+        self.render_settings = RenderSettings.from_config(cfg.render)
+        self.tracker = Tracker(cfg.tracking, self.render_settings)
+        if hasattr(self, "mapper"):
+            self.mapper.cfg, self.mapper.loss_cfg = cfg.mapping, cfg.loss
+        if hasattr(self, "lifecycle"):
+            self.lifecycle.static_frames_to_return = cfg.dynamics.static_frames_to_return
+
+    # ------------------------------------------------------------------ helpers
+
+    def render_view(self, pose_c2w: np.ndarray, intrinsics: Intrinsics | None = None) -> RenderOutput:
+        """The map seen from ``pose_c2w`` (processing resolution unless told otherwise)."""
+        T_w2c = se3_inverse(torch.as_tensor(pose_c2w, dtype=torch.float64)).to(torch.float32)
+        with torch.no_grad():
+            return render_map(self.gaussians, T_w2c, intrinsics or self.intrinsics, self.render_settings)
+
+    def _initial_pose(self) -> torch.Tensor:
+        """World-to-camera start of tracking: the previous pose, or a constant-velocity guess."""
+        T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1]))
+        if self.cfg.tracking.constant_velocity and len(self.poses_c2w) >= 2:
+            T_prev2 = se3_inverse(torch.as_tensor(self.poses_c2w[-2]))
+            return T_prev @ se3_inverse(T_prev2) @ T_prev
+        return T_prev
+
+    def _mask_ghosts(self, id_image: np.ndarray, excluded: set[int], T_w2c: torch.Tensor) -> np.ndarray:
+        """Mark background pixels where excluded objects' Gaussians still render.
+
+        An object judged dynamic keeps its Gaussians until the next keyframe prunes them;
+        until then they draw it where it used to be, over background it no longer hides.
+        Those pixels say nothing about the pose, so they leave the background set.
+        """
+        if not excluded or not len(self.gaussians):
+            return id_image
+        sel = self.gaussians.select_objects(excluded)
+        if not bool(sel.any()):
+            return id_image
+        g = self.gaussians
+        indicator = sel.to(g.colors.dtype)[:, None].expand(-1, 3).contiguous()
+        with torch.no_grad():
+            from gassidy_core.render import render
+
+            out = render(g.means, g.quats, g.log_scales, indicator, g.opacity_logits, T_w2c.to(torch.float32),
+                         self.intrinsics, self.render_settings)
+        ghost = (out.color[..., 0] > GHOST_ALPHA).numpy() & (id_image == 0)
+        if not ghost.any():
+            return id_image
+        masked = id_image.copy()
+        masked[ghost] = GHOST_ID
+        return masked
+
+    def _update_ate(self) -> None:
+        if self.gt_trajectory is None or len(self.poses_c2w) % ATE_EVERY:
+            return
+        from gassidy_core.eval import ate_so_far
+
+        try:
+            self._ate_cm = ate_so_far(np.asarray(self.timestamps), np.stack(self.poses_c2w), self.gt_trajectory)
+        except Exception as exc:  # a progress figure must never stop the run, but say why it is missing
+            if not getattr(self, "_ate_warned", False):
+                self._ate_warned = True
+                log.warning("running ATE unavailable: %s: %s", type(exc).__name__, exc)
+
+    # ------------------------------------------------------------------ the frame
+
+    def process(self, frame: Frame, instances: list[Instance] | None, *, flags: Iterable[str] = (),
+                timing_ms: dict[str, float] | None = None) -> FrameProcessed:
+        cfg = self.cfg
+        t_start = time.perf_counter()
+        timing = dict(timing_ms or {})
+        flags = list(flags)
+        dynamic = cfg.slam.dynamic
+        instances = [i for i in (instances or []) if i.mask.any()] if dynamic else []
+        for inst in instances:
+            self.class_names[inst.id] = inst.class_name
+        h, w = frame.depth_m.shape
+        id_image = id_image_from_instances(instances, (h, w))
+        present = sorted({i.id for i in instances})
+
+        depth = np.nan_to_num(frame.depth_m.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        if not (depth > 0).any():
+            lam = 1.0
+            flags.append("no_valid_depth")
+            log.warning("frame %d (%s): no valid depth; tracking on colour only", frame.index, frame.stem)
+        else:
+            lam = adaptive_lambda(depth, cfg.loss.lambda_lo, cfg.loss.lambda_up)
+
+        rgb_t = torch.as_tensor(frame.rgb, dtype=torch.float32) / 255.0
+        depth_t = torch.as_tensor(depth)
+        ids_t = torch.as_tensor(id_image)
+        decision: GmmDecision | None = None
+        flows = None
+        excluded: set[int] = set()
+        iters = (0, 0)
+        first = not self.poses_c2w
+
+        if first:
+            T = torch.eye(4, dtype=torch.float64)
+            kf = Keyframe(0, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam)
+            t0 = time.perf_counter()
+            stats = self.mapper.initialize(self.gaussians, kf)
+            timing["mapping"] = (time.perf_counter() - t0) * 1e3
+            last_render = self.render_view(np.eye(4))
+        else:
+            T_init = self._initial_pose()
+            scale = cfg.tracking.resolution_scale
+            excluded_before = self.lifecycle.excluded_ids() if dynamic else set()
+            ids_coarse = self._mask_ghosts(id_image, excluded_before, T_init)
+            tf = make_tracking_frame(frame.rgb, depth, ids_coarse, present, self.intrinsics, lam, scale)
+            coarse, flows = self.tracker.coarse(self.gaussians, T_init, tf)
+            timing["coarse"] = coarse.time_ms
+            t0 = time.perf_counter()
+            if dynamic and present and flows is not None:
+                d = cfg.dynamics
+                decision = classify(flows, d.theta, d.aic_rule, d.gmm_max_components, d.seed)
+            dyn_now = decision.dynamic_now if decision is not None else set()
+            excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
+            timing["gmm"] = (time.perf_counter() - t0) * 1e3
+            if excluded != excluded_before:  # newly excluded objects may leave ghosts too
+                tf = make_tracking_frame(frame.rgb, depth, self._mask_ghosts(id_image, excluded, coarse.T_w2c),
+                                         present, self.intrinsics, lam, scale)
+            fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, set(present) - excluded)
+            timing["fine"] = fine.time_ms
+            T = fine.T_w2c
+            iters = (coarse.iterations, fine.iterations)
+            if coarse.nonfinite or fine.nonfinite:
+                flags.append("nonfinite_loss")
+                log.warning("frame %d (%s): non-finite loss, pose update rejected", frame.index, frame.stem)
+            if cfg.tracking.fine_max_iters and not fine.converged and not fine.nonfinite:
+                flags.append("tracking_not_converged")
+            last_render = fine.last_render or coarse.last_render
+
+        pose_c2w = se3_inverse(T).numpy()
+        self.poses_c2w.append(pose_c2w)
+        self.timestamps.append(frame.timestamp)
+
+        # Keyframe: co-visibility of the Gaussians this view touched vs the last keyframe's.
+        visible_uids = self.gaussians.uids[last_render.visible] if last_render is not None and len(self.gaussians) \
+            else torch.zeros(0, dtype=torch.int64)
+        valid_depth = depth[depth > 0]
+        median_depth = float(np.median(valid_depth)) if valid_depth.size else 1.0
+        kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth)
+        if kdec.is_keyframe and not first:
+            t0 = time.perf_counter()
+            self.n_keyframes += 1
+            kf = Keyframe(self.n_keyframes - 1, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam,
+                          set(excluded))
+            stats = self.mapper.add_keyframe(self.gaussians, kf, excluded)
+            timing["mapping"] = (time.perf_counter() - t0) * 1e3
+        if kdec.is_keyframe:
+            if first:
+                self.n_keyframes = 1
+            self.bus.publish(KeyframeAdded(frame.index, self.n_keyframes - 1, pose_c2w, stats.n_new,
+                                           stats.n_pruned_dynamic))
+
+        objects = []
+        for oid in present:
+            st = self.lifecycle.state(oid) if oid in self.lifecycle else None
+            p = decision.p_dynamic.get(oid, float("nan")) if decision is not None else float("nan")
+            objects.append(ObjectDecision(
+                id=oid, class_name=self.class_names.get(oid, "object"), p_dynamic=float(p),
+                dynamic_now=bool(decision is not None and oid in decision.dynamic_now),
+                excluded=oid in excluded,
+                static_streak=st.static_streak if st else 0,
+                frames_until_return=st.frames_until_return if st else 0,
+                loss_flow=[float(v) for v in flows.flow(oid)] if flows is not None else [],
+            ))
+        self._update_ate()
+        timing["total"] = (time.perf_counter() - t_start) * 1e3 + timing.get("segmentation", 0.0)
+        event = FrameProcessed(
+            frame=frame.index, timestamp=frame.timestamp, pose_c2w=pose_c2w, keyframe=kdec.is_keyframe,
+            lambda_a=lam, theta=cfg.dynamics.theta, objects=objects,
+            background_loss_flow=[float(v) for v in flows.flow(0)] if flows is not None else [],
+            iterations=iters, timing_ms=timing, flags=flags, ate_cm_so_far=self._ate_cm,
+            n_gaussians=len(self.gaussians), n_keyframes=self.n_keyframes,
+        )
+        self.bus.publish(event)
+        return event

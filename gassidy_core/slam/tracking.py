@@ -1,0 +1,172 @@
+"""Camera tracking with rendering loss flows (SPEC §4 steps 1 and 4).
+
+The pose is a world-to-camera transform ``T``; each phase optimises a tangent vector
+``xi = (rho, phi)`` applied on the left, ``exp(xi) @ T_start`` (Adam, separate learning
+rates for translation and rotation, as MonoGS). Map tensors are not optimised here.
+
+- :meth:`Tracker.coarse`: K iterations on the background loss only; the loss of every
+  component (background and each object) is recorded at every iteration — the rendering
+  loss flows the dynamics decision reads.
+- :meth:`Tracker.fine`: the background plus the objects the lifecycle table lets in,
+  until the pose update falls below ``fine_tol`` or ``fine_max_iters`` is reached.
+
+A non-finite loss or pose stops the phase and keeps the last finite pose (flagged).
+Pixels the map does not cover (rendered opacity below 0.5) take no part in the depth
+term: their rendered depth is not a measurement of the pose.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from gassidy_core.camera import Intrinsics
+from gassidy_core.config import TrackingConfig
+from gassidy_core.gaussians import GaussianMap
+from gassidy_core.geometry import se3_exp
+from gassidy_core.render import RenderOutput, RenderSettings, render
+from gassidy_core.slam.dynamics import LossFlows
+from gassidy_core.slam.losses import PixelSets, component_losses, pixel_sets
+
+COVERED_ALPHA = 0.5
+
+
+@dataclass
+class TrackingFrame:
+    """One frame at tracking resolution, prepared once and reused by every iteration."""
+
+    rgb: Tensor                 # [H, W, 3] float in [0, 1]
+    depth_m: Tensor             # [H, W] metres, 0 = invalid
+    intrinsics: Intrinsics      # at this resolution
+    sets: PixelSets             # background + one set per object, in ``object_ids`` order
+    object_ids: list[int]       # objects present in the frame
+    lam: float                  # lambda_a of the frame
+
+
+def make_tracking_frame(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.ndarray, object_ids: list[int],
+                        intrinsics: Intrinsics, lam: float, scale: float) -> TrackingFrame:
+    """Downscale a frame for tracking (area for colour, nearest for depth and ids, so no
+    invalid depth is averaged into a valid one and masks keep integer ids)."""
+    import cv2
+
+    w = max(8, int(round(intrinsics.width * scale)))
+    h = max(8, int(round(intrinsics.height * scale)))
+    if (w, h) != (intrinsics.width, intrinsics.height):
+        rgb_u8 = cv2.resize(rgb_u8, (w, h), interpolation=cv2.INTER_AREA)
+        depth_m = cv2.resize(depth_m, (w, h), interpolation=cv2.INTER_NEAREST)
+        id_image = cv2.resize(id_image.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+        intrinsics = intrinsics.scaled(w, h)
+    ids_t = torch.as_tensor(id_image.astype(np.int64))
+    return TrackingFrame(
+        rgb=torch.as_tensor(rgb_u8, dtype=torch.float32) / 255.0,
+        depth_m=torch.as_tensor(np.nan_to_num(depth_m, nan=0.0), dtype=torch.float32),
+        intrinsics=intrinsics,
+        sets=pixel_sets(ids_t, object_ids),
+        object_ids=list(object_ids),
+        lam=lam,
+    )
+
+
+@dataclass
+class PhaseResult:
+    T_w2c: Tensor                       # [4, 4] float64, the pose after the phase
+    iterations: int
+    losses: np.ndarray                  # [iterations, 1 + M] every component's loss per iteration
+    converged: bool = False
+    nonfinite: bool = False
+    last_render: RenderOutput | None = field(default=None, repr=False)
+    time_ms: float = 0.0
+
+
+class Tracker:
+    def __init__(self, cfg: TrackingConfig, render_settings: RenderSettings):
+        self.cfg = cfg
+        self.render_settings = render_settings
+
+    def _optimise(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, weights: Tensor,
+                  max_iters: int, tol: float | None, lr_decay: float = 1.0) -> PhaseResult:
+        """Minimise ``sum_c weights[c] * L_c`` over the pose; record every L_c per iteration.
+
+        weights: Tensor  # [1 + M] 1 for the components that drive the pose, 0 otherwise
+        """
+        t0 = time.perf_counter()
+        T_start = T_start.to(torch.float64)
+        # Translation and rotation as two tensors so each gets its own Adam learning rate.
+        rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        optim = torch.optim.Adam([
+            {"params": [rho], "lr": self.cfg.lr_translation},
+            {"params": [phi], "lr": self.cfg.lr_rotation},
+        ])
+        history: list[np.ndarray] = []
+        good_xi = torch.zeros(6, dtype=torch.float64)  # last pose whose loss was finite
+        last_render = None
+        converged = nonfinite = False
+        g = gmap
+        params = (g.means.detach(), g.quats.detach(), g.log_scales.detach(), g.colors.detach(),
+                  g.opacity_logits.detach())
+        used = weights > 0
+
+        it = 0
+        for it in range(1, max_iters + 1):
+            xi = torch.cat([rho, phi])
+            viewmat = (se3_exp(xi) @ T_start).to(torch.float32)
+            out = render(*params, viewmat, frame.intrinsics, self.render_settings)
+            depth_obs = torch.where(out.alpha.detach() > COVERED_ALPHA, frame.depth_m, torch.zeros_like(frame.depth_m))
+            comp = component_losses(out.color, out.depth, frame.rgb, depth_obs, frame.sets, frame.lam)
+            history.append(comp.detach().double().numpy())
+            last_render = out
+            driving = comp[used]
+            # NaN = an empty pixel set (no evidence, contributes nothing); inf = broken.
+            if torch.isinf(driving).any():
+                nonfinite = True  # keep the last pose that gave a finite loss
+                break
+            if torch.isnan(driving).all():
+                break  # no pixel of the driving components: nothing to optimise on
+            good_xi = xi.detach().clone()
+            loss = (torch.nan_to_num(comp, nan=0.0) * weights).sum()
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            if not (bool(torch.isfinite(rho.grad).all()) and bool(torch.isfinite(phi.grad).all())):
+                nonfinite = True
+                break
+            optim.step()
+            if lr_decay != 1.0:
+                # Adam's steps stay near the learning rate however close the optimum is;
+                # shrinking it lets the fine phase settle instead of jittering around it.
+                for group in optim.param_groups:
+                    group["lr"] *= lr_decay
+            if tol is not None and float((torch.cat([rho, phi]).detach() - good_xi).norm()) < tol:
+                converged = True
+                break
+        # A phase that ran out normally keeps its last step; one that hit a non-finite loss
+        # falls back to the last pose with a finite loss.
+        final_xi = good_xi if (nonfinite or not history) else torch.cat([rho, phi]).detach()
+        T = se3_exp(final_xi) @ T_start
+        losses = np.stack(history) if history else np.zeros((0, int(weights.numel())))
+        return PhaseResult(T.detach(), it, losses, converged, nonfinite, last_render,
+                           (time.perf_counter() - t0) * 1e3)
+
+    def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame) -> tuple[PhaseResult, LossFlows]:
+        """K iterations on the background loss; returns the phase and the loss flows."""
+        n = 1 + len(frame.object_ids)
+        weights = torch.zeros(n, dtype=torch.float32)
+        weights[0] = 1.0
+        res = self._optimise(gmap, T_start, frame, weights, self.cfg.coarse_iters, tol=None)
+        flows = None
+        if res.losses.shape[0] >= 2:
+            flows = LossFlows(
+                background=res.losses[:, 0].copy(),
+                objects={oid: res.losses[:, 1 + k].copy() for k, oid in enumerate(frame.object_ids)},
+            )
+        return res, flows
+
+    def fine(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, included_ids: set[int]) -> PhaseResult:
+        """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``."""
+        weights = torch.tensor([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
+        return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters, tol=self.cfg.fine_tol,
+                              lr_decay=self.cfg.fine_lr_decay)

@@ -1,0 +1,117 @@
+"""Tracking and the per-frame system on synthetic frames with exact ground truth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gassidy_core.config import load_config
+from gassidy_core.data.synthetic import generate_sequence
+from gassidy_core.gaussians import GaussianMap
+from gassidy_core.geometry import se3_exp, se3_inverse, se3_log
+from gassidy_core.render import RenderSettings
+from gassidy_core.slam.events import FrameProcessed, KeyframeAdded
+from gassidy_core.slam.mapping import Keyframe, Mapper
+from gassidy_core.slam.system import SlamSystem
+from gassidy_core.slam.tracking import Tracker, make_tracking_frame
+
+W, H = 160, 120
+
+
+@pytest.fixture(scope="module")
+def static_map():
+    """A map fitted to one static synthetic frame at its ground-truth pose."""
+    f = generate_sequence("static", n_frames=1, width=W, height=H, seed=1).frames[0]
+    cfg = load_config("synthetic", ["mapping.downsample_first=4", "tracking.resolution_scale=1.0"])
+    T_gt = se3_inverse(torch.as_tensor(f.gt_pose_c2w))
+    gmap = GaussianMap.empty()
+    kf = Keyframe(0, 0, torch.as_tensor(f.rgb, dtype=torch.float32) / 255, torch.as_tensor(f.depth_m),
+                  torch.zeros(H, W, dtype=torch.int64), T_gt.float(), 0.9)
+    Mapper(cfg.mapping, cfg.loss, f.intrinsics, RenderSettings()).initialize(gmap, kf)
+    tf = make_tracking_frame(f.rgb, f.depth_m, np.zeros((H, W), np.int64), [], f.intrinsics, 0.9, 1.0)
+    return cfg, gmap, tf, T_gt
+
+
+@pytest.mark.parametrize("xi", [
+    [0.02, -0.015, 0.015, 0.02, -0.02, 0.015],     # 2.9 cm, 1.8 deg
+    [0.01, 0.025, -0.015, 0.025, 0.015, -0.01],    # 3.1 cm, 1.8 deg
+])
+def test_tracking_recovers_a_perturbed_pose(static_map, xi):
+    cfg, gmap, tf, T_gt = static_map
+    T0 = se3_exp(torch.tensor(xi, dtype=torch.float64)) @ T_gt
+    tracker = Tracker(cfg.tracking, RenderSettings())
+    coarse, flows = tracker.coarse(gmap, T0, tf)
+    fine = tracker.fine(gmap, coarse.T_w2c, tf, set())
+    err = se3_log(fine.T_w2c @ se3_inverse(T_gt))
+    assert float(err[:3].norm()) < 0.005, f"translation error {100 * float(err[:3].norm()):.3f} cm"
+    assert np.degrees(float(err[3:].norm())) < 0.2
+    assert coarse.iterations == cfg.tracking.coarse_iters
+    assert flows.background.shape == (cfg.tracking.coarse_iters,)
+    # The coarse phase decreases the background loss it optimises.
+    assert flows.background[-1] < 0.7 * flows.background[0]
+
+
+def test_nonfinite_loss_keeps_the_last_finite_pose(static_map, monkeypatch):
+    cfg, gmap, tf, T_gt = static_map
+    import gassidy_core.slam.tracking as tracking
+
+    calls = {"n": 0}
+    real = tracking.component_losses
+
+    def breaks_on_third(*args, **kwargs):
+        calls["n"] += 1
+        out = real(*args, **kwargs)
+        return out * float("inf") if calls["n"] == 3 else out
+
+    monkeypatch.setattr(tracking, "component_losses", breaks_on_third)
+    T0 = se3_exp(torch.tensor([0.01, 0, 0, 0, 0, 0], dtype=torch.float64)) @ T_gt
+    res = Tracker(cfg.tracking, RenderSettings()).fine(gmap, T0, tf, set())
+    assert res.nonfinite and res.iterations == 3
+    assert torch.isfinite(res.T_w2c).all()
+    # Two finite iterations were taken; the pose is the one after them, not after the third.
+    assert not torch.allclose(res.T_w2c, T0)
+
+
+def test_system_processes_frames_and_publishes_typed_events():
+    seq = generate_sequence("walking", n_frames=4, width=80, height=60, seed=0)
+    cfg = load_config("synthetic", ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10",
+                                    "mapping.iters=5", "keyframes.max_gap=2"])
+    system = SlamSystem(cfg, seq.frames[0].intrinsics)
+    seen = []
+    system.bus.subscribe(seen.append)
+    for f in seq.frames:
+        ev = system.process(f, f.extras["instances"])
+        assert isinstance(ev, FrameProcessed) and np.isfinite(ev.pose_c2w).all()
+    frames = [e for e in seen if isinstance(e, FrameProcessed)]
+    keyframes = [e for e in seen if isinstance(e, KeyframeAdded)]
+    assert [e.frame for e in frames] == [0, 1, 2, 3]
+    assert keyframes and keyframes[0].frame == 0          # the first frame is a keyframe
+    assert frames[0].iterations == (0, 0)                 # the first frame only seeds the map
+    later = frames[1]
+    assert later.iterations[0] == 5 and len(later.background_loss_flow) == 4
+    assert {o.id for o in later.objects} <= {1, 2}
+    for o in later.objects:
+        assert len(o.loss_flow) == 4 and 0.0 <= o.p_dynamic <= 1.0
+    assert len(system.poses_c2w) == 4 and system.n_keyframes == len(keyframes)
+
+
+def test_baseline_ignores_instances():
+    seq = generate_sequence("walking", n_frames=2, width=64, height=48, seed=0)
+    cfg = load_config("synthetic", ["slam.dynamic=false", "tracking.coarse_iters=3", "tracking.fine_max_iters=2",
+                                    "mapping.init_iters=5"])
+    system = SlamSystem(cfg, seq.frames[0].intrinsics)
+    events = [system.process(f, f.extras["instances"]) for f in seq.frames]
+    assert all(e.objects == [] for e in events)
+    assert system.gaussians.object_ids.unique().tolist() == [0]  # no object ids in the map
+
+
+def test_frame_without_valid_depth_tracks_on_colour_and_says_so():
+    seq = generate_sequence("static", n_frames=2, width=64, height=48, seed=0)
+    cfg = load_config("synthetic", ["tracking.coarse_iters=3", "tracking.fine_max_iters=2", "mapping.init_iters=5"])
+    system = SlamSystem(cfg, seq.frames[0].intrinsics)
+    system.process(seq.frames[0], [])
+    f = seq.frames[1]
+    f.depth_m = np.zeros_like(f.depth_m)
+    ev = system.process(f, [])
+    assert "no_valid_depth" in ev.flags and ev.lambda_a == 1.0
+    assert np.isfinite(ev.pose_c2w).all()
