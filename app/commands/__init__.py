@@ -9,4 +9,5 @@ COMMAND_MODULES = [
     "app.commands.segment",
     "app.commands.config_cmd",
     "app.commands.eval_cmd",
+    "app.commands.run",
 ]

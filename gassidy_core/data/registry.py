@@ -130,3 +130,11 @@ def open_dataset(name_or_path: str | Path, data_root: str | Path | None = None, 
 
 def known_names() -> list[str]:
     return sorted(SEQUENCES) + sorted(_LOADERS)
+
+
+def _open_synthetic(name: str, data_root=None, **options) -> Dataset:  # imported on use: the scene code is heavy
+    from gassidy_core.data.synthetic.dataset import open_synthetic
+    return open_synthetic(name, data_root, **options)
+
+
+register_loader("synthetic", _open_synthetic)  # synthetic/<variant>, built in (no download)

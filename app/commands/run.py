@@ -1,0 +1,103 @@
+"""`gassidy run`: the whole pipeline over one sequence, headless, into an output folder.
+
+    gassidy run --dataset synthetic/walking --frames 60 --out runs/walking
+    gassidy run --path data/rgbd_dataset_freiburg3_walking_xyz --masks masks/ --out runs/wxyz
+    gassidy run --dataset tum/walk_xyz --baseline --set tracking.coarse_iters=20 --out runs/base
+
+Exit codes: 0 done, 2 bad input (printed by app/cli.py as one line), 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from app.commands.config_args import add_config_args, config_from_args
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "run",
+        help="run Gassidy (or the static baseline) over a sequence and write trajectory, decisions, map, metrics",
+        description=(
+            "Track and map a sequence headless. Writes OUT/trajectory.txt (TUM format, one line per frame), "
+            "OUT/decisions.jsonl (one JSON object per frame), OUT/map.ply (3DGS PLY + object_id), "
+            "OUT/config.yaml (the resolved config) and OUT/metrics.json, frame by frame so that a crash or "
+            "Ctrl-C keeps every finished frame. The default config follows the dataset: configs/tum.yaml, "
+            "bonn.yaml or synthetic.yaml."
+        ),
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--dataset", metavar="NAME",
+                     help="short name: synthetic/walking (also moved_box, static, crowd), tum/walk_xyz, bonn/balloon, ...")
+    src.add_argument("--path", metavar="DIR", help="a sequence folder in TUM / BONN layout (e.g. from `gassidy synth`)")
+    seg = p.add_mutually_exclusive_group()
+    seg.add_argument("--masks", metavar="DIR",
+                     help="precomputed mask folder (default: DIR/masks when the sequence folder has one)")
+    seg.add_argument("--seg-model", metavar="FILE",
+                     help="segmentation model: *.tflite (LiteRT), *.pt / *.onnx (ultralytics), or ground_truth")
+    add_config_args(p)
+    p.add_argument("--baseline", action="store_true",
+                   help="the static GS-SLAM-style baseline: same code, no masks, no lifecycle, no pruning "
+                        "(= --set slam.dynamic=false)")
+    p.add_argument("--frames", type=int, metavar="N", default=None, help="process at most N frames (data.max_frames)")
+    p.add_argument("--stride", type=int, metavar="K", default=None, help="use every K-th frame (data.stride)")
+    p.add_argument("--data-root", metavar="DIR", default=None,
+                   help="where short names are looked up (default: $GASSIDY_DATA or ./data)")
+    p.add_argument("--out", required=True, metavar="OUT", help="output folder (created)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def _resolved_args(args: argparse.Namespace) -> argparse.Namespace:
+    """The config arguments with the dataset's default config and the shortcut flags as
+    overrides; the shortcuts win over --set because they are the more specific request."""
+    from gassidy_core.slam.pipeline import default_config_name
+
+    overrides = list(args.overrides)
+    if args.frames is not None:
+        overrides.append(f"data.max_frames={args.frames}")
+    if args.stride is not None:
+        overrides.append(f"data.stride={args.stride}")
+    if args.baseline:
+        overrides.append("slam.dynamic=false")
+    config = args.config or default_config_name(args.path or args.dataset)
+    return argparse.Namespace(config=config, overrides=overrides)
+
+
+def run(args: argparse.Namespace) -> int:
+    from gassidy_core.slam.pipeline import dataset_from_config, default_segmenter, run_sequence
+
+    cfg = config_from_args(_resolved_args(args))      # bad keys / values: before any output
+    dataset = dataset_from_config(args.path or args.dataset, cfg, args.data_root, is_path=args.path is not None)
+    segmenter = default_segmenter(dataset, args.masks, args.seg_model)
+    if segmenter is None and cfg.slam.dynamic:
+        print(f"gassidy run: note: no masks for {dataset.name} (no --masks, --seg-model or masks/ folder); "
+              "every frame is processed with no objects", file=sys.stderr)
+    try:
+        summary = run_sequence(dataset, segmenter, cfg, args.out, progress=not args.quiet)
+    finally:
+        if segmenter is not None:
+            segmenter.close()
+    _print_summary(summary)
+    return 130 if summary.interrupted else 0
+
+
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
+def _print_summary(summary) -> None:
+    m = summary.metrics
+    traj = m.get("trajectory") or {}
+    speed = m.get("speed") or {}
+    parts = [f"{summary.n_frames} frames"]
+    if traj.get("ate_rmse_cm") is not None:
+        parts.append(f"ATE RMSE {traj['ate_rmse_cm']:.2f} cm (std {traj['ate_std_cm']:.2f}, {traj['pairs']} pairs)")
+    if speed.get("fps") is not None:
+        parts.append(f"{speed['fps']:.2f} frames/s")
+    dec = m.get("decisions")
+    if dec and (dec.get("precision") is not None or dec.get("recall") is not None):
+        parts.append(f"precision {_fmt(dec['precision'])} recall {_fmt(dec['recall'])}")
+    state = "interrupted" if summary.interrupted else "done"
+    print(f"{state}: {', '.join(parts)}; outputs in {summary.out_dir}")

@@ -1,0 +1,337 @@
+"""The content of a run's ``metrics.json`` (SPEC §7), collected frame by frame.
+
+:class:`RunMetrics` is fed each processed frame (``add_frame``) and assembles the summary
+at the end; its parts work on their own too, so the viewer can keep a live table:
+
+- trajectory — ATE over *all* processed frames (not keyframes only) against the
+  dataset's ground truth, SE(3) Umeyama, association within 0.02 s
+  (:func:`gassidy_core.eval.compute_ate`): RMSE / std / mean / median / max in cm, pairs;
+- images (:class:`ImageMetrics`) — PSNR and SSIM of the map rendered at the estimated
+  pose against the input, every :data:`IMAGE_EVERY` frames, right after the frame is
+  processed (the map as it stood then), on all pixels and on *static* pixels; LPIPS when
+  the package and its weights are present, else null with the reason;
+- decisions (:class:`DecisionMetrics`) — where ground-truth labels exist, per-frame and
+  micro-averaged precision / recall of the ``excluded`` ids against the moving ids
+  (:func:`gassidy_core.eval.score_frame` conventions), and per-object counts;
+- speed (:class:`StageTimes`) — fps (processed frames / wall time) and the mean and total
+  of every ``timing_ms`` stage.
+
+Static pixels: pixels of no object that moves in this frame according to the labels
+(when the frame has labels), else of no object the run excluded in this frame. The first
+is the same pixel set for Gassidy and the baseline, so their static-pixel figures compare.
+"""
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import asdict, dataclass
+from typing import Any, Callable, Iterable, Mapping
+
+import cv2
+import numpy as np
+
+from gassidy_core.errors import DatasetError
+from gassidy_core.eval.decisions import FrameLabels, score_frame
+from gassidy_core.eval.images import lpips_or_none, psnr, ssim
+from gassidy_core.eval.trajectory import Trajectory as EvalTrajectory
+from gassidy_core.eval.trajectory import compute_ate
+from gassidy_core.segmentation.base import Instance
+from gassidy_core.slam.events import FrameProcessed
+
+__all__ = [
+    "IMAGE_EVERY", "ImageScores", "ImageMetrics", "DecisionMetrics", "StageTimes", "RunMetrics",
+    "static_pixel_mask", "trajectory_metrics", "as_eval_trajectory", "lpips_unavailable_reason",
+]
+
+IMAGE_EVERY = 5  # frames between image-quality evaluations (SPEC §7)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _mean(values: Iterable[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def as_eval_trajectory(traj, name: str = "ground truth") -> EvalTrajectory | None:
+    """Any object with ``timestamps`` [N] and ``poses_c2w`` [N, 4, 4] (the data layer's
+    Trajectory) as the evaluation Trajectory; None stays None."""
+    if traj is None or isinstance(traj, EvalTrajectory):
+        return traj
+    return EvalTrajectory(np.asarray(traj.timestamps), np.asarray(traj.poses_c2w), name)
+
+
+def static_pixel_mask(shape_hw: tuple[int, int], instances: Iterable[Instance] | None,
+                      dynamic_ids: Iterable[int]) -> np.ndarray:
+    """bool [H, W]: True where no instance whose id is in ``dynamic_ids`` covers the pixel.
+
+    Masks of another size than ``shape_hw`` (a render at another resolution) are resized
+    nearest-neighbour."""
+    h, w = shape_hw
+    keep = np.ones((h, w), dtype=bool)
+    dyn = {int(i) for i in dynamic_ids}
+    for inst in instances or ():
+        if int(inst.id) not in dyn:
+            continue
+        mask = np.asarray(inst.mask, dtype=bool)
+        if mask.shape != (h, w):
+            mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+        keep &= ~mask
+    return keep
+
+
+def lpips_unavailable_reason() -> str:
+    """Why :func:`gassidy_core.eval.lpips_or_none` gives None on this machine."""
+    if importlib.util.find_spec("lpips") is None:
+        return "the 'lpips' package is not installed (pip install lpips)"
+    return ("the LPIPS weights (its linear layers and the torchvision backbone in the torch hub cache) "
+            "are not on disk; they are never downloaded during a run")
+
+
+def trajectory_metrics(timestamps: Iterable[float], poses_c2w: Iterable[np.ndarray], gt) -> dict[str, Any]:
+    """ATE of the estimated poses (timestamps [N] s, poses [N, 4, 4] camera-to-world)
+    against ``gt`` (any trajectory with timestamps / poses_c2w, or None).
+
+    Keys: ate_rmse_cm, ate_std_cm, ate_mean_cm, ate_median_cm, ate_max_cm, pairs (None
+    each when there is no ATE), frames (estimated poses) and note (why there is no ATE,
+    else None)."""
+    ts = np.asarray(list(timestamps), dtype=np.float64)
+    poses = [np.asarray(p, dtype=np.float64) for p in poses_c2w]
+    out: dict[str, Any] = {k: None for k in ("ate_rmse_cm", "ate_std_cm", "ate_mean_cm", "ate_median_cm",
+                                             "ate_max_cm", "pairs")}
+    out["frames"] = int(ts.shape[0])
+    out["note"] = None
+    gt = as_eval_trajectory(gt)
+    finite = [bool(np.all(np.isfinite(p))) for p in poses]
+    if gt is None:
+        out["note"] = "the sequence has no ground-truth trajectory"
+        return out
+    if not all(finite):
+        # the writer leaves such poses out of trajectory.txt; the ATE matches that file
+        ts = ts[np.array(finite, dtype=bool)]
+        poses = [p for p, ok in zip(poses, finite) if ok]
+    est = EvalTrajectory(ts, np.stack(poses) if poses else np.zeros((0, 4, 4)), "estimate")
+    try:
+        result = compute_ate(gt, est)
+    except DatasetError as exc:
+        out["note"] = str(exc)
+        return out
+    out.update(result.to_dict())
+    return out
+
+
+# ----------------------------------------------------------------------------- images
+
+
+@dataclass
+class ImageScores:
+    """Image quality of one evaluated frame (None: nothing to score, or LPIPS unavailable)."""
+
+    frame: int
+    psnr_db: float | None
+    psnr_static_db: float | None
+    ssim: float | None
+    ssim_static: float | None
+    lpips: float | None
+    static_from: str          # "labels" or "excluded": how the static pixels were chosen
+    static_fraction: float    # share of the pixels that count as static
+
+
+class ImageMetrics:
+    """Rendered-vs-input quality every ``every`` frames (frame indices 0, every, 2 every ...)."""
+
+    def __init__(self, every: int = IMAGE_EVERY, use_lpips: bool = True) -> None:
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"ImageMetrics: every must be an integer >= 1, got {every!r}")
+        self.every = every
+        self.use_lpips = use_lpips
+        self.rows: list[ImageScores] = []
+        self._lpips_note: str | None = None if use_lpips else "LPIPS was switched off for this run"
+
+    def due(self, frame_index: int) -> bool:
+        return frame_index % self.every == 0
+
+    def add(self, frame_index: int, rendered, observed, static_mask: np.ndarray | None = None,
+            static_from: str = "excluded") -> ImageScores:
+        """Score one frame. rendered: [H, W, 3] float in [0, 1] (numpy or torch) or uint8;
+        observed: the input [H, W, 3] (uint8); static_mask: bool [H, W] or None (= all)."""
+        if hasattr(rendered, "detach"):
+            rendered = rendered.detach().cpu().numpy()
+        rendered = np.asarray(rendered)
+        observed = np.asarray(observed)
+        h, w = rendered.shape[:2]
+        if observed.shape[:2] != (h, w):  # a render at another resolution than the input
+            observed = cv2.resize(observed, (w, h), interpolation=cv2.INTER_AREA)
+        if static_mask is not None and static_mask.shape != (h, w):
+            static_mask = cv2.resize(static_mask.astype(np.uint8), (w, h),
+                                     interpolation=cv2.INTER_NEAREST).astype(bool)
+        lp = None
+        if self._lpips_note is None:
+            lp = lpips_or_none(rendered, observed)
+            if lp is None:
+                self._lpips_note = lpips_unavailable_reason()
+        row = ImageScores(
+            frame=int(frame_index),
+            psnr_db=psnr(rendered, observed),
+            psnr_static_db=psnr(rendered, observed, static_mask) if static_mask is not None else psnr(rendered, observed),
+            ssim=ssim(rendered, observed),
+            ssim_static=ssim(rendered, observed, static_mask) if static_mask is not None else ssim(rendered, observed),
+            lpips=lp,
+            static_from=static_from,
+            static_fraction=float(static_mask.mean()) if static_mask is not None else 1.0,
+        )
+        self.rows.append(row)
+        return row
+
+    def summary(self) -> dict[str, Any]:
+        rows = self.rows
+        return {
+            "every_n_frames": self.every,
+            "frames": len(rows),
+            "psnr_db": _mean(r.psnr_db for r in rows),
+            "psnr_static_db": _mean(r.psnr_static_db for r in rows),
+            "ssim": _mean(r.ssim for r in rows),
+            "ssim_static": _mean(r.ssim_static for r in rows),
+            "lpips": _mean(r.lpips for r in rows),
+            "lpips_note": self._lpips_note if rows else None,
+            "per_frame": [asdict(r) for r in rows],
+        }
+
+
+# ----------------------------------------------------------------------------- decisions
+
+
+class DecisionMetrics:
+    """Precision / recall of the excluded ids against ground-truth motion labels."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict[str, Any]] = []
+        self.unlabelled = 0
+        self.objects: dict[int, dict[str, Any]] = {}
+
+    def add(self, frame_index: int, stem: str, objects: Iterable, labels: FrameLabels | None) -> None:
+        """``objects``: the frame's ObjectDecisions (id, class_name, excluded)."""
+        objects = list(objects)
+        excluded = {int(o.id) for o in objects if o.excluded}
+        if labels is None:
+            self.unlabelled += 1
+            return
+        moving_in_view = labels.moving & labels.present
+        for o in objects:
+            rec = self.objects.setdefault(int(o.id), {"class": o.class_name, "frames_seen": 0, "frames_excluded": 0,
+                                                      "frames_moving": 0, "frames_excluded_while_moving": 0})
+            rec["frames_seen"] += 1
+            rec["frames_excluded"] += int(o.excluded)
+            rec["frames_moving"] += int(o.id in moving_in_view)
+            rec["frames_excluded_while_moving"] += int(o.excluded and o.id in moving_in_view)
+        s = score_frame(stem, excluded, labels)
+        self.rows.append({"frame": int(frame_index), "stem": stem, "true_positives": s.true_positives,
+                          "false_positives": s.false_positives, "false_negatives": s.false_negatives,
+                          "precision": s.precision, "recall": s.recall})
+
+    def summary(self) -> dict[str, Any] | None:
+        """None when no processed frame had labels."""
+        if not self.rows:
+            return None
+        tp = sum(r["true_positives"] for r in self.rows)
+        fp = sum(r["false_positives"] for r in self.rows)
+        fn = sum(r["false_negatives"] for r in self.rows)
+        return {
+            "frames": len(self.rows),
+            "frames_without_labels": self.unlabelled,
+            "true_positives": tp, "false_positives": fp, "false_negatives": fn,
+            "precision": tp / (tp + fp) if tp + fp else None,   # micro-averaged over frames
+            "recall": tp / (tp + fn) if tp + fn else None,
+            "objects": {str(k): v for k, v in sorted(self.objects.items())},
+            "per_frame": list(self.rows),
+        }
+
+
+# ----------------------------------------------------------------------------- speed
+
+
+class StageTimes:
+    """Mean and total milliseconds of every ``timing_ms`` key seen."""
+
+    def __init__(self) -> None:
+        self._total: dict[str, float] = {}
+        self._count: dict[str, int] = {}
+
+    def add(self, timing_ms: Mapping[str, float]) -> None:
+        for key, ms in timing_ms.items():
+            self._total[key] = self._total.get(key, 0.0) + float(ms)
+            self._count[key] = self._count.get(key, 0) + 1
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """{stage: {"mean_ms", "total_ms", "frames"}}; the mean is over the frames that ran it."""
+        return {k: {"mean_ms": self._total[k] / self._count[k], "total_ms": self._total[k], "frames": self._count[k]}
+                for k in self._total}
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+class RunMetrics:
+    """Everything metrics.json holds, fed one processed frame at a time.
+
+    ``gt_trajectory``: the dataset's ground truth (or None); ``info``: extra keys copied to
+    the top of the summary (sequence name, mode).
+    """
+
+    def __init__(self, gt_trajectory=None, *, every: int = IMAGE_EVERY, use_lpips: bool = True,
+                 info: Mapping[str, Any] | None = None) -> None:
+        self.gt = as_eval_trajectory(gt_trajectory)
+        self.info = dict(info or {})
+        self.images = ImageMetrics(every, use_lpips)
+        self.decisions = DecisionMetrics()
+        self.stages = StageTimes()
+        self.timestamps: list[float] = []
+        self.poses_c2w: list[np.ndarray] = []
+        self.flag_counts: dict[str, int] = {}
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.timestamps)
+
+    def add_frame(self, frame, event: FrameProcessed, instances: list[Instance] | None,
+                  labels: FrameLabels | None = None,
+                  render_view: Callable[[np.ndarray], Any] | None = None) -> ImageScores | None:
+        """One processed frame: its input (``frame``: gassidy_core.data.Frame), the core's
+        ``event``, the instances the segmenter gave (None: none), its ground-truth labels
+        and ``render_view(pose_c2w) -> RenderOutput`` of the current map. Returns the image
+        scores when this frame was due for them."""
+        self.timestamps.append(float(event.timestamp))
+        self.poses_c2w.append(np.asarray(event.pose_c2w, dtype=np.float64).copy())
+        self.stages.add(event.timing_ms)
+        for flag in event.flags:
+            self.flag_counts[flag] = self.flag_counts.get(flag, 0) + 1
+        self.decisions.add(event.frame, frame.stem, event.objects, labels)
+        if render_view is None or not self.images.due(event.frame):
+            return None
+        if labels is not None:
+            dynamic, source = labels.moving & labels.present, "labels"
+        else:
+            dynamic, source = {o.id for o in event.objects if o.excluded}, "excluded"
+        rendered = render_view(event.pose_c2w).color
+        h, w = rendered.shape[:2]
+        mask = static_pixel_mask((int(h), int(w)), instances, dynamic)
+        return self.images.add(event.frame, rendered, frame.rgb, mask, source)
+
+    def summary(self, wall_s: float) -> dict[str, Any]:
+        """The metrics.json ``metrics`` object. ``wall_s``: seconds the frame loop took."""
+        n = self.n_frames
+        decisions = self.decisions.summary()
+        return {
+            **self.info,
+            "frames": n,
+            "trajectory": trajectory_metrics(self.timestamps, self.poses_c2w, self.gt),
+            "images": self.images.summary(),
+            "decisions": decisions,
+            "decisions_note": None if decisions is not None else "no processed frame has ground-truth motion labels",
+            "flags": dict(self.flag_counts),
+            "speed": {
+                "fps": n / wall_s if wall_s > 0 and n else None,
+                "wall_s": float(wall_s),
+                "stages_ms": self.stages.summary(),
+            },
+        }

@@ -1,0 +1,285 @@
+"""One headless run over a sequence (``gassidy run``; the viewer drives the same function
+from its own thread): frames -> segmenter -> :class:`~gassidy_core.slam.system.SlamSystem`
+-> the output folder and metrics.json.
+
+    ds = dataset_from_config("synthetic/walking", cfg)
+    summary = run_sequence(ds, default_segmenter(ds), cfg, "out/run1")
+
+Faults (SPEC §9). An output folder that cannot be written fails before the first frame.
+A segmenter that throws costs that frame its objects (flag ``segmenter_failed``, one log
+line). Ctrl-C or ``stop.set()`` ends the run cleanly (``interrupted``). A dataset error in
+the middle (a corrupt PNG at frame k) ends the run with ``error`` set and is re-raised as a
+:class:`GassidyError` naming the file once the outputs are closed. In every case the
+frames finished before the fault are in trajectory.txt and decisions.jsonl, and map.ply,
+metrics.json and a ``RunFinished`` event are written last.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from gassidy_core.config import GassidyConfig, config_to_dict
+from gassidy_core.data.base import Dataset
+from gassidy_core.data.frame import Frame
+from gassidy_core.errors import DatasetError, GassidyError
+from gassidy_core.eval.decisions import FrameLabels, load_labels
+from gassidy_core.segmentation.base import Instance, Segmenter
+from gassidy_core.slam.events import EventBus, RunFinished, RunStarted
+from gassidy_core.slam.metrics import IMAGE_EVERY, RunMetrics, as_eval_trajectory
+from gassidy_core.slam.outputs import RunWriter
+
+__all__ = [
+    "RunSummary", "run_sequence", "dataset_kind", "default_config_name", "dataset_from_config",
+    "default_segmenter", "dataset_labels",
+]
+
+log = logging.getLogger("gassidy.pipeline")
+
+LABELS_FILE = "labels.json"
+MASKS_DIR = "masks"
+_DEFAULT_DEPTH_SCALE = 5000.0  # data.depth_scale's default: the loaders' own choice stands
+
+
+@dataclass
+class RunSummary:
+    """How a run ended. ``metrics``: the ``metrics`` object of metrics.json."""
+
+    out_dir: Path
+    n_frames: int                 # frames processed (each has its trajectory/decision line)
+    metrics: dict[str, Any]
+    interrupted: bool = False
+    error: str | None = None
+
+
+# ----------------------------------------------------------------------------- set-up
+
+
+def dataset_kind(name_or_path: str | Path) -> str:
+    """'synthetic', 'bonn' or 'tum' (the default config's name) for a short name or folder.
+
+    A folder is synthetic when ``gassidy synth`` wrote it (its sequence.json says so),
+    BONN when named like one without a calibration file of its own, TUM otherwise."""
+    from gassidy_core.data.registry import _is_bonn
+
+    text = str(name_or_path)
+    prefix = text.split("/", 1)[0]
+    if prefix in ("synthetic", "bonn", "tum") and not Path(text).is_dir():
+        return prefix
+    folder = Path(text).expanduser()
+    meta = folder / "sequence.json"
+    if meta.is_file():
+        try:
+            if str(json.loads(meta.read_text()).get("generator", "")).startswith("gassidy-synth"):
+                return "synthetic"
+        except (OSError, ValueError, AttributeError):
+            pass  # not ours: judge by the name
+    return "bonn" if _is_bonn(folder.resolve()) else "tum"
+
+
+def default_config_name(name_or_path: str | Path) -> str:
+    """The shipped config for a dataset: configs/<kind>.yaml (tum, bonn or synthetic)."""
+    return dataset_kind(name_or_path)
+
+
+def dataset_from_config(name_or_path: str | Path, cfg: GassidyConfig, data_root: str | Path | None = None,
+                        *, is_path: bool = False) -> Dataset:
+    """Open a dataset with the ``data`` section's options (start, stride, max_frames,
+    width / height with 0 = native, depth_scale when changed from its default, so that a
+    calibration file's own scale otherwise stands; never for the synthetic scenes, whose
+    depth is generated in metres).
+    ``is_path``: ``name_or_path`` is a folder, never a short name."""
+    from gassidy_core.data.registry import open_dataset
+
+    d = cfg.data
+    opts: dict[str, Any] = {"start": d.start, "stride": d.stride, "max_frames": d.max_frames,
+                            "width": d.width or None, "height": d.height or None}
+    target: str | Path = Path(name_or_path).expanduser().absolute() if is_path else name_or_path
+    if dataset_kind(target) != "synthetic" or is_path:
+        if d.depth_scale != _DEFAULT_DEPTH_SCALE:  # else a calibration file's scale wins
+            opts["depth_scale"] = d.depth_scale
+    return open_dataset(target, data_root, **opts)
+
+
+def default_segmenter(dataset: Dataset, masks: str | Path | None = None, seg_model: str | None = None,
+                      **options) -> Segmenter | None:
+    """``--masks`` / ``--seg-model`` if given; else the synthetic scene's ground truth for a
+    synthetic dataset, else the sequence folder's ``masks/`` when it has one, else None
+    (every frame without objects). Masks are resized to the frame when the dataset is
+    processed at another resolution than its images."""
+    from gassidy_core.segmentation.factory import make_segmenter
+
+    k, src = dataset.intrinsics, dataset.source_intrinsics
+    resize = (k.width, k.height) != (src.width, src.height)
+    if masks or seg_model:
+        return make_segmenter(seg_model, str(masks) if masks else None, resize_masks=resize, **options)
+    if getattr(dataset, "has_masks", False):
+        return make_segmenter("ground_truth", None, **options)
+    root = getattr(dataset, "root", None)
+    if root is not None and (Path(root) / MASKS_DIR).is_dir():
+        log.info("using the mask folder %s", Path(root) / MASKS_DIR)
+        return make_segmenter(None, str(Path(root) / MASKS_DIR), resize_masks=resize, **options)
+    return None
+
+
+def dataset_labels(dataset: Dataset) -> dict[str, FrameLabels] | None:
+    """Ground-truth motion labels of a sequence folder (``labels.json``), or None. Synthetic
+    datasets generated in memory carry theirs on each frame (``extras["label"]``)."""
+    root = getattr(dataset, "root", None)
+    if root is not None and (Path(root) / LABELS_FILE).is_file():
+        return load_labels(Path(root) / LABELS_FILE)
+    return None
+
+
+def _frame_labels(frame: Frame, labels: dict[str, FrameLabels] | None) -> FrameLabels | None:
+    if labels is not None:
+        return labels.get(frame.stem)
+    entry = frame.extras.get("label")
+    if entry is None:
+        return None
+    return FrameLabels(frozenset(int(i) for i in entry["present"]), frozenset(int(i) for i in entry["moving"]))
+
+
+def _default_system(cfg: GassidyConfig, intrinsics, bus: EventBus, gt_trajectory):
+    from gassidy_core.slam.system import SlamSystem
+
+    return SlamSystem(cfg, intrinsics, bus, gt_trajectory=gt_trajectory)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def _segment(segmenter: Segmenter | None, frame: Frame) -> tuple[list[Instance] | None, list[str], float | None]:
+    """(instances, flags, milliseconds); a failing segmenter gives no instances."""
+    if segmenter is None:
+        return None, [], None
+    t0 = time.perf_counter()
+    try:
+        instances = segmenter.segment(frame)
+    except Exception as exc:  # noqa: BLE001 - any segmenter fault costs the frame its objects only
+        log.warning("frame %d (%s): segmenter failed (%s: %s); processing it with no objects",
+                    frame.index, frame.stem, type(exc).__name__, exc)
+        return None, ["segmenter_failed"], (time.perf_counter() - t0) * 1e3
+    return instances, [], (time.perf_counter() - t0) * 1e3
+
+
+def _cap_depth(frame: Frame, max_depth_m: float) -> None:
+    if max_depth_m > 0:
+        frame.depth_m = np.where(frame.depth_m > max_depth_m, 0.0, frame.depth_m).astype(np.float32)
+
+
+def _progress_bar(total: int, name: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=name, unit="frame", disable=not enabled, dynamic_ncols=True, leave=True)
+
+
+def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConfig, out_dir: str | Path, *,
+                 bus: EventBus | None = None, progress: bool = True, stop: threading.Event | None = None,
+                 system_factory: Callable[..., Any] | None = None,
+                 labels: dict[str, FrameLabels] | None = None) -> RunSummary:
+    """Run the SLAM system over ``dataset`` and write ``out_dir`` (see the module docstring).
+
+    ``segmenter``: instance source, or None for no objects; with ``slam.dynamic: false``
+    (the baseline) its instances never reach the system and it is only run when labels
+    exist (the static-pixel metrics need the moving objects' masks). ``bus``: extra
+    subscribers (the viewer); ``stop``: set from another thread to end the run after the
+    current frame. ``system_factory(cfg, intrinsics, bus, gt_trajectory)`` builds the
+    system (default :class:`~gassidy_core.slam.system.SlamSystem`). ``labels``: ground
+    truth motion labels by rgb stem (default: the folder's labels.json, or each synthetic
+    frame's own).
+    Returns the :class:`RunSummary`; raises GassidyError after closing the outputs when
+    the dataset fails mid-sequence.
+    """
+    bus = bus or EventBus()
+    out_dir = Path(out_dir)
+    writer = RunWriter(out_dir, config=cfg)  # an unwritable folder fails here, before any frame
+    writer.attach(bus)
+    if labels is None:
+        labels = dataset_labels(dataset)
+    gt = as_eval_trajectory(dataset.gt_trajectory(), f"{dataset.name} ground truth")
+    mode = "gassidy" if cfg.slam.dynamic else "baseline"
+    metrics = RunMetrics(gt, every=IMAGE_EVERY, info={"sequence": dataset.name, "mode": mode})
+    n_total = len(dataset)
+    interrupted, error, fault = False, None, None
+    system = None
+    prefetch = None
+    frame: Frame | None = None
+    t_loop = time.perf_counter()
+    try:
+        system = (system_factory or _default_system)(cfg, dataset.intrinsics, bus, gt)
+        bus.publish(RunStarted(config_to_dict(cfg), dataset.name, n_total, gt is not None))
+        from gassidy_core.data.prefetch import Prefetcher
+
+        prefetch = Prefetcher(dataset, depth=cfg.data.prefetch)
+        frames = iter(prefetch)
+        t_loop = time.perf_counter()
+        with _progress_bar(n_total, dataset.name, progress) as bar:
+            while True:
+                if stop is not None and stop.is_set():
+                    interrupted = True
+                    break
+                t0 = time.perf_counter()
+                frame = next(frames, None)
+                if frame is None:
+                    break
+                timing = {"data_wait": (time.perf_counter() - t0) * 1e3}
+                _cap_depth(frame, cfg.data.max_depth_m)
+                frame_labels = _frame_labels(frame, labels)
+                instances, flags = None, []
+                if cfg.slam.dynamic or frame_labels is not None:
+                    instances, flags, seg_ms = _segment(segmenter, frame)
+                    if seg_ms is not None:
+                        timing["segmentation"] = seg_ms
+                event = system.process(frame, instances if cfg.slam.dynamic else None, flags=flags,
+                                       timing_ms=timing)
+                metrics.add_frame(frame, event, instances, frame_labels, system.render_view)
+                bar.update(1)
+                if event.ate_cm_so_far is not None:
+                    bar.set_postfix_str(f"ATE {event.ate_cm_so_far:.2f} cm", refresh=False)
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted after %d frames", metrics.n_frames)
+    except GassidyError as exc:
+        error, fault = str(exc), exc
+    except Exception as exc:  # a bug: record it in the outputs, then let it surface with its traceback
+        error, fault = f"{type(exc).__name__}: {exc}", exc
+    finally:
+        wall_s = time.perf_counter() - t_loop
+        if prefetch is not None:
+            prefetch.close()
+        summary_metrics = _finish(writer, bus, system, metrics, wall_s, interrupted, error)
+    if isinstance(fault, GassidyError):
+        where = f"after {metrics.n_frames} of {n_total} frames of {dataset.name}"
+        kind = type(fault) if isinstance(fault, DatasetError) else GassidyError
+        raise kind(f"{fault} ({where}; the finished frames are in {out_dir})") from fault
+    if fault is not None:
+        raise fault
+    return RunSummary(out_dir, metrics.n_frames, summary_metrics, interrupted, error)
+
+
+def _finish(writer: RunWriter, bus: EventBus, system, metrics: RunMetrics, wall_s: float,
+            interrupted: bool, error: str | None) -> dict[str, Any]:
+    """map.ply, metrics.json and RunFinished; each step guarded so the others still happen."""
+    if system is not None:
+        try:
+            writer.write_map(system.gaussians)
+        except Exception as exc:  # noqa: BLE001 - the line files and metrics still matter
+            log.error("map.ply could not be written: %s", exc)
+            error = error or f"map.ply not written: {exc}"
+    try:
+        summary = metrics.summary(wall_s)
+    except Exception as exc:  # noqa: BLE001
+        log.exception("metrics could not be computed")
+        summary = {"note": f"metrics could not be computed: {type(exc).__name__}: {exc}"}
+    bus.publish(RunFinished(metrics.n_frames, summary, interrupted, error))
+    if not writer.closed:  # the writer was unsubscribed after a failure of its own
+        writer.write_metrics(summary, metrics.n_frames, interrupted, error)
+        writer.close()
+    return summary
