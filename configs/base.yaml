@@ -42,8 +42,9 @@ mapping:
   window_size: 8         # >= 1; keyframes optimised together
   iters: 40              # >= 0; mapping iterations per keyframe
   init_iters: 200        # >= 0; mapping iterations on the first frame
-  downsample_first: 32   # >= 1; one in this many valid pixels seeds the map on the first frame
-  downsample_keyframe: 128  # >= 1; one in this many pixels adds Gaussians on later keyframes
+  downsample_first: 32   # >= 1; one in this many valid pixels of a 640x480 frame seeds the map (first frame);
+                         # at other processing sizes the same number of Gaussians is seeded
+  downsample_keyframe: 128  # >= 1; the same, for later keyframes
   opacity_prune: 0.05    # [0, 1); Gaussians below this opacity are removed
   scale_reg: 10.0        # >= 0; weight of the scale regulariser
   lr_means: 1.0e-4       # learning rates, all > 0

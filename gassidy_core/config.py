@@ -357,10 +357,11 @@ class MappingConfig(_Section):
     iters: int = _field(40, "mapping iterations per keyframe", range=(0, None))
     init_iters: int = _field(200, "mapping iterations on the first frame", range=(0, None))
     downsample_first: int = _field(
-        32, "keep one in this many valid pixels when initialising from the first frame", range=(1, None)
+        32, "keep one in this many valid pixels of a 640x480 frame when initialising from the first frame "
+        "(scaled with the processing size, so the map gets the same number of Gaussians)", range=(1, None)
     )
     downsample_keyframe: int = _field(
-        128, "keep one in this many pixels when adding Gaussians from a keyframe", range=(1, None)
+        128, "keep one in this many pixels of a 640x480 frame when adding Gaussians from a keyframe", range=(1, None)
     )
     opacity_prune: float = _field(
         0.05, "Gaussians whose opacity falls below this are removed", range=(0, 1), closed=_RIGHT_OPEN

@@ -32,6 +32,10 @@ from gassidy_core.geometry import backproject_depth, se3_inverse
 from gassidy_core.render import RenderSettings, render_map
 from gassidy_core.slam.losses import isotropic_scale_regulariser, masked_loss
 
+# The paper's seeding factors (32 / 128 on TUM) are for 640x480 frames; at another
+# processing resolution the same number of Gaussians is seeded (see seed_gaussians).
+REFERENCE_PIXELS = 640 * 480
+
 # A pixel is "explained" by the map when it renders opaque and at the right depth.
 EXPLAINED_ALPHA = 0.95
 EXPLAINED_DEPTH_FRAC = 0.05
@@ -74,11 +78,14 @@ class Mapper:
     # ------------------------------------------------------------------ seeding
 
     def seed_gaussians(self, kf: Keyframe, factor: int, candidates: Tensor) -> GaussianMap:
-        """Gaussians at a random 1/``factor`` of the candidate pixels (at least one).
+        """Gaussians at a random 1/``factor`` of the candidate pixels (at least one), with
+        ``factor`` meant for a 640x480 frame: at a smaller processing resolution the
+        effective factor shrinks with the pixel count, so the map gets the paper's density.
 
         candidates: Tensor  # [H, W] bool
         """
         intr = self.intrinsics
+        factor = max(1, int(round(factor * intr.width * intr.height / REFERENCE_PIXELS)))
         idx = candidates.reshape(-1).nonzero().squeeze(1)
         if idx.numel() == 0:
             return GaussianMap.empty()

@@ -39,8 +39,9 @@ from gassidy_core.slam.tracking import Tracker, make_tracking_frame
 log = logging.getLogger("gassidy.slam")
 
 ATE_EVERY = 10  # frames between running-ATE updates (an SVD over all poses so far)
-GHOST_ID = -1   # id-image value of pixels no loss may use (see SlamSystem._mask_ghosts)
-GHOST_ALPHA = 0.1
+UNUSABLE_ID = -1     # id-image value of pixels no tracking loss may use (SlamSystem._mask_unusable)
+GHOST_ALPHA = 0.1    # rendered weight of excluded objects' Gaussians above which a pixel is a ghost
+UNCOVERED_ALPHA = 0.5  # rendered opacity below which the map does not cover a pixel
 
 
 def id_image_from_instances(instances: Iterable[Instance], shape: tuple[int, int]) -> np.ndarray:
@@ -99,30 +100,32 @@ class SlamSystem:
             return T_prev @ se3_inverse(T_prev2) @ T_prev
         return T_prev
 
-    def _mask_ghosts(self, id_image: np.ndarray, excluded: set[int], T_w2c: torch.Tensor) -> np.ndarray:
-        """Mark background pixels where excluded objects' Gaussians still render.
+    def _mask_unusable(self, id_image: np.ndarray, excluded: set[int], T_w2c: torch.Tensor) -> np.ndarray:
+        """Mark the pixels no tracking loss should use, from one render at the start pose.
 
-        An object judged dynamic keeps its Gaussians until the next keyframe prunes them;
-        until then they draw it where it used to be, over background it no longer hides.
-        Those pixels say nothing about the pose, so they leave the background set.
+        - uncovered: the map renders (almost) nothing there (a region never seen, or the
+          background a pruned dynamic object hid): black rendered colour says nothing
+          about the pose (MonoGS weights its photometric term by opacity likewise);
+        - ghosts: an object judged dynamic keeps its Gaussians until the next keyframe
+          prunes them; until then they draw it where it used to be, over background it
+          no longer hides.
         """
-        if not excluded or not len(self.gaussians):
-            return id_image
-        sel = self.gaussians.select_objects(excluded)
-        if not bool(sel.any()):
+        if not len(self.gaussians):
             return id_image
         g = self.gaussians
+        sel = g.select_objects(excluded) if excluded else torch.zeros(len(g), dtype=torch.bool)
         indicator = sel.to(g.colors.dtype)[:, None].expand(-1, 3).contiguous()
         with torch.no_grad():
             from gassidy_core.render import render
 
             out = render(g.means, g.quats, g.log_scales, indicator, g.opacity_logits, T_w2c.to(torch.float32),
                          self.intrinsics, self.render_settings)
-        ghost = (out.color[..., 0] > GHOST_ALPHA).numpy() & (id_image == 0)
-        if not ghost.any():
+        unusable = (out.alpha < UNCOVERED_ALPHA).numpy()
+        unusable |= (out.color[..., 0] > GHOST_ALPHA).numpy() & (id_image == 0)
+        if not unusable.any():
             return id_image
         masked = id_image.copy()
-        masked[ghost] = GHOST_ID
+        masked[unusable] = UNUSABLE_ID
         return masked
 
     def _update_ate(self) -> None:
@@ -181,7 +184,7 @@ class SlamSystem:
             T_init = self._initial_pose()
             scale = cfg.tracking.resolution_scale
             excluded_before = self.lifecycle.excluded_ids() if dynamic else set()
-            ids_coarse = self._mask_ghosts(id_image, excluded_before, T_init)
+            ids_coarse = self._mask_unusable(id_image, excluded_before, T_init)
             tf = make_tracking_frame(frame.rgb, depth, ids_coarse, present, self.intrinsics, lam, scale)
             coarse, flows = self.tracker.coarse(self.gaussians, T_init, tf)
             timing["coarse"] = coarse.time_ms
@@ -193,7 +196,7 @@ class SlamSystem:
             excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
             timing["gmm"] = (time.perf_counter() - t0) * 1e3
             if excluded != excluded_before:  # newly excluded objects may leave ghosts too
-                tf = make_tracking_frame(frame.rgb, depth, self._mask_ghosts(id_image, excluded, coarse.T_w2c),
+                tf = make_tracking_frame(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
                                          present, self.intrinsics, lam, scale)
             fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, set(present) - excluded)
             timing["fine"] = fine.time_ms
