@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from tum_reference import tum_associate
 
 from gassidy_core.camera import Intrinsics
 from gassidy_core.data.bonn import BONN_INTRINSICS, T_M, T_ROS, BonnDataset, marker_to_camera
@@ -79,28 +80,12 @@ def stamps(n, t0=100.0, dt=1 / 30, jitter=0.0):
 # ---------------------------------------------------------------------------------------
 # association
 # ---------------------------------------------------------------------------------------
-def _associate_py(first, second, offset, max_difference):
-    """TUM's associate.py (Sturm et al.), transcribed: the reference behaviour."""
-    first_keys, second_keys = list(first), list(second)
-    potential = [(abs(a - (b + offset)), a, b) for a in first_keys for b in second_keys
-                 if abs(a - (b + offset)) < max_difference]
-    potential.sort()
-    matches = []
-    for _, a, b in potential:
-        if a in first_keys and b in second_keys:
-            first_keys.remove(a)
-            second_keys.remove(b)
-            matches.append((a, b))
-    matches.sort()
-    return matches
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_associate_matches_tum_reference_with_contention(seed):
     rng = np.random.default_rng(seed)
     a = sorted(set(np.round(rng.uniform(0, 5, 150), 4).tolist()))
     b = sorted(set(np.round(rng.uniform(0, 5, 140), 4).tolist()))
-    ref = _associate_py(a, b, 0.0, 0.02)
+    ref = tum_associate(a, b, 0.0, 0.02)
     got = [(a[i], b[j]) for i, j in associate(a, b, 0.02)]
     assert len(ref) > 30
     assert got == ref

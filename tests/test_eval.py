@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tum_reference import tum_associate
 from scipy.spatial.transform import Rotation
 
 from app.cli import main
@@ -58,22 +59,6 @@ def _evo_ate_m(gt_file: Path, est_file: Path, max_diff: float = 0.02):
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((gt, est))
     return ape.get_all_statistics(), est.num_poses
-
-
-def _tum_associate_reference(first: np.ndarray, second: np.ndarray, max_difference: float):
-    """TUM benchmark associate.py, transcribed: all candidate pairs, closest first, each used once."""
-    first_keys, second_keys = list(range(len(first))), list(range(len(second)))
-    potential = [(abs(first[a] - second[b]), a, b) for a in first_keys for b in second_keys
-                 if abs(first[a] - second[b]) <= max_difference]
-    potential.sort()
-    matches = []
-    for _, a, b in potential:
-        if a in first_keys and b in second_keys:
-            first_keys.remove(a)
-            second_keys.remove(b)
-            matches.append((a, b))
-    matches.sort()
-    return matches
 
 
 # ----------------------------------------------------------------------------- ATE
@@ -144,7 +129,9 @@ def test_association_matches_tum_associate_on_random_stamps():
     gt_t = np.sort(rng.uniform(0, 5, 300))
     est_t = rng.uniform(0, 5, 120)  # unsorted on purpose
     est_idx, gt_idx = associate(est_t, gt_t, max_dt=0.02)
-    assert list(zip(est_idx.tolist(), gt_idx.tolist())) == _tum_associate_reference(est_t, gt_t, 0.02)
+    got = sorted((float(est_t[i]), float(gt_t[j])) for i, j in zip(est_idx, gt_idx))
+    assert len(got) > 30 and got == tum_associate(est_t.tolist(), gt_t.tolist(), 0.0, 0.02)
+    assert list(est_idx) == sorted(est_idx)  # sorted by estimate index
 
 
 def test_fewer_than_three_pairs_names_both_files():

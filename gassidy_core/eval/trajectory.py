@@ -120,39 +120,20 @@ def load_tum_trajectory(path: str | Path) -> Trajectory:
 
 def associate(est_timestamps: np.ndarray, gt_timestamps: np.ndarray,
               max_dt: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs (est index [P], gt index [P]) of timestamps within ``max_dt`` seconds.
+    """Pairs (est index [P], gt index [P]) of timestamps closer than ``max_dt`` seconds.
 
-    TUM ``associate.py`` semantics: among all candidate pairs, the closest in time is taken
-    first and each pose of either side is used at most once. Sorted by estimate index.
+    TUM ``associate.py`` semantics (the loaders' :func:`gassidy_core.data.tum.associate`,
+    one implementation for both): the closest pairs first, each pose of either side used
+    at most once. Sorted by estimate index.
     """
-    est_t = np.asarray(est_timestamps, dtype=np.float64)
-    gt_t = np.asarray(gt_timestamps, dtype=np.float64)
-    order = np.argsort(gt_t, kind="stable")
-    g = gt_t[order]
-    lo = np.searchsorted(g, est_t - max_dt, side="left")
-    hi = np.searchsorted(g, est_t + max_dt, side="right")
-    counts = hi - lo
-    ei = np.repeat(np.arange(est_t.shape[0]), counts)
-    # position within each estimate's candidate run, added to that run's start
-    starts = np.repeat(np.cumsum(counts) - counts, counts)
-    gi_sorted = np.repeat(lo, counts) + (np.arange(ei.shape[0]) - starts)
-    dt = np.abs(est_t[ei] - g[gi_sorted])
-    keep = dt <= max_dt
-    ei, gi_sorted, dt = ei[keep], gi_sorted[keep], dt[keep]
-    candidates = np.lexsort((gi_sorted, ei, dt))  # by dt, ties by est then gt index
-    used_est = np.zeros(est_t.shape[0], dtype=bool)
-    used_gt = np.zeros(g.shape[0], dtype=bool)
-    pairs: list[tuple[int, int]] = []
-    for c in candidates:
-        a, b = ei[c], gi_sorted[c]
-        if not used_est[a] and not used_gt[b]:
-            used_est[a] = used_gt[b] = True
-            pairs.append((int(a), int(order[b])))
-    pairs.sort()
+    from gassidy_core.data.tum import associate as tum_associate
+
+    pairs = tum_associate(np.asarray(est_timestamps, dtype=np.float64), np.asarray(gt_timestamps, dtype=np.float64),
+                          max_difference=max_dt)
     if not pairs:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    idx = np.array(pairs, dtype=np.int64)
-    return idx[:, 0], idx[:, 1]
+    est_idx, gt_idx = (np.asarray(v, dtype=np.int64) for v in zip(*sorted(pairs)))
+    return est_idx, gt_idx
 
 
 # ----------------------------------------------------------------------------- alignment
