@@ -53,6 +53,8 @@ mapping:
   lr_scales: 1.0e-3
   lr_rotations: 1.0e-3
   threaded: false        # mapping in its own thread (results must not depend on timing)
+  reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped
+                         # object can be judged static and return (false: none from dynamic pixels)
 
 slam:
   dynamic: true          # false = the static GS-SLAM-style baseline (no masks, lifecycle, pruning)

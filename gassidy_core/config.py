@@ -373,6 +373,11 @@ class MappingConfig(_Section):
     lr_scales: float = _field(1e-3, "learning rate of the log-scales", **_POSITIVE)
     lr_rotations: float = _field(1e-3, "learning rate of the quaternions", **_POSITIVE)
     threaded: bool = _field(False, "run mapping in its own thread (tests keep this off for determinism)")
+    reseed_excluded: bool = _field(
+        True, "on keyframes, re-seed excluded objects from their current pixels as probation Gaussians "
+        "(hidden from tracking and from other views), so an object that stopped can be judged static "
+        "again and return; false = SPEC section 5 read literally (no Gaussians from dynamic pixels)",
+    )
 
 
 @dataclass(frozen=True)

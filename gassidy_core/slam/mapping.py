@@ -11,7 +11,12 @@
   visible; optimise over
   the window of recent keyframes with the loss of every excluded object's pixels masked
   out, plus the scale regulariser; drop Gaussians whose opacity fell below
-  ``mapping.opacity_prune``.
+  ``mapping.opacity_prune``; then (``mapping.reseed_excluded``) re-seed every excluded
+  object from this keyframe's pixels as *probation* Gaussians fitted to those pixels
+  alone. Tracking keeps them out of every loss but the object's own, so the next
+  frames test whether the object still moves: if it stopped, its loss behaves like the
+  background's, it is classified static and returns after the lifecycle's static frames.
+  Without them an object pruned while moving could never look static again.
 
 Camera poses are fixed here (tracking owns them). Deterministic: pixel sampling and the
 keyframe order use a generator seeded from the keyframe index.
@@ -35,6 +40,9 @@ from gassidy_core.slam.losses import isotropic_scale_regulariser, masked_loss
 # The paper's seeding factors (32 / 128 on TUM) are for 640x480 frames; at another
 # processing resolution the same number of Gaussians is seeded (see seed_gaussians).
 REFERENCE_PIXELS = 640 * 480
+
+# Opacity logit that takes a Gaussian out of a render (sigmoid ~ 1e-13, below 1/255).
+HIDDEN_LOGIT = -30.0
 
 # A pixel is "explained" by the map when it renders opaque and at the right depth.
 EXPLAINED_ALPHA = 0.95
@@ -117,7 +125,15 @@ class Mapper:
     # ------------------------------------------------------------------ optimisation
 
     def _optimise(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
-                  rng: torch.Generator) -> float:
+                  rng: torch.Generator, hidden: Tensor | None = None, trainable: Tensor | None = None,
+                  only_id: int | None = None) -> float:
+        """Adam over the map on ``keyframes`` (the newest every other iteration).
+
+        hidden: Tensor     # [N] bool: Gaussians left out of every render (probation objects)
+        trainable: Tensor  # [N] bool: the only Gaussians that get updates (None = all)
+        only_id            # fit only the pixels of this object (probation fit) instead of
+                           # all pixels but the excluded objects'
+        """
         if iters == 0 or len(gmap) == 0:
             return float("nan")
         c = self.cfg
@@ -131,21 +147,35 @@ class Mapper:
             {"params": [params["log_scales"]], "lr": c.lr_scales},
             {"params": [params["quats"]], "lr": c.lr_rotations},
         ])
+        frozen = None if trainable is None else ~trainable
         newest = keyframes[-1]
         loss_value = float("nan")
+        from gassidy_core.render import render
+
         for it in range(iters):
             # Alternate the newest keyframe with a random one of the window: the new
             # region gets most updates, older views keep it consistent.
             kf = newest if (it % 2 == 0 or len(keyframes) == 1) else keyframes[
                 int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
-            out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
-            loss = masked_loss(out.color, out.depth, kf.rgb, kf.depth_m, kf.lam, kf.id_image,
-                               exclude_ids=excluded_now | kf.excluded_ids)
+            opac = gmap.opacity_logits
+            if hidden is not None:
+                opac = torch.where(hidden, torch.full_like(opac, HIDDEN_LOGIT), opac)
+            out = render(gmap.means, gmap.quats, gmap.log_scales, gmap.colors, opac, kf.T_w2c, self.intrinsics,
+                         self.render_settings)
+            if only_id is not None:
+                ids, excl = (kf.id_image == only_id).to(torch.int64), {0}
+            else:
+                ids, excl = kf.id_image, excluded_now | kf.excluded_ids
+            loss = masked_loss(out.color, out.depth, kf.rgb, kf.depth_m, kf.lam, ids, exclude_ids=excl)
             loss = loss + c.scale_reg * isotropic_scale_regulariser(gmap.log_scales)
             if not torch.isfinite(loss):
                 break  # keep the last finite state; the next keyframe tries again
             optim.zero_grad(set_to_none=True)
             loss.backward()
+            if frozen is not None:
+                for t in params.values():
+                    if t.grad is not None:
+                        t.grad[frozen] = 0.0
             optim.step()
             loss_value = float(loss.detach())
         for t in params.values():
@@ -153,6 +183,23 @@ class Mapper:
         with torch.no_grad():
             gmap.quats.copy_(torch.nn.functional.normalize(gmap.quats, dim=1))
         return loss_value
+
+    def _seed_probation(self, gmap: GaussianMap, kf: Keyframe, excluded_now: set[int]) -> int:
+        """Excluded objects, re-seeded from this keyframe's pixels and fitted to them alone."""
+        n_new = 0
+        for oid in sorted(excluded_now):
+            candidates = (kf.id_image == oid) & (kf.depth_m > 0)
+            if not bool(candidates.any()):
+                continue
+            new = self.seed_gaussians(kf, max(1, self.cfg.downsample_first // 4), candidates)
+            first_new = len(gmap)
+            gmap.add(new)
+            n_new += len(new)
+            trainable = torch.zeros(len(gmap), dtype=torch.bool)
+            trainable[first_new:] = True
+            rng = torch.Generator().manual_seed(self.seed * 104729 + kf.index * 31 + oid)
+            self._optimise(gmap, [kf], self.cfg.iters, set(), rng, trainable=trainable, only_id=oid)
+        return n_new
 
     # ------------------------------------------------------------------ entry points
 
@@ -187,8 +234,13 @@ class Mapper:
         self.window = (self.window + [kf])[-self.cfg.window_size:]
         rng = torch.Generator().manual_seed(self.seed * 7919 + kf.index)
         loss = self._optimise(gmap, self.window, self.cfg.iters, excluded_now, rng)
-        pruned = self._prune_transparent(gmap)
+        if self.cfg.reseed_excluded and excluded_now:
+            n_new += self._seed_probation(gmap, kf, excluded_now)
+        pruned = self._prune_transparent(gmap, protect=gmap.select_objects(excluded_now))
         return MappingStats(n_new, n_dyn, pruned, self.cfg.iters, loss, (time.perf_counter() - t0) * 1e3)
 
-    def _prune_transparent(self, gmap: GaussianMap) -> int:
-        return gmap.prune(gmap.opacities < self.cfg.opacity_prune) if len(gmap) else 0
+    def _prune_transparent(self, gmap: GaussianMap, protect: Tensor | None = None) -> int:
+        if not len(gmap):
+            return 0
+        low = gmap.opacities < self.cfg.opacity_prune
+        return gmap.prune(low & ~protect if protect is not None else low)
