@@ -16,7 +16,6 @@ term: their rendered depth is not a measurement of the pose.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
