@@ -41,9 +41,6 @@ from gassidy_core.slam.losses import isotropic_scale_regulariser, masked_loss
 # processing resolution the same number of Gaussians is seeded (see seed_gaussians).
 REFERENCE_PIXELS = 640 * 480
 
-# Opacity logit that takes a Gaussian out of a render (sigmoid ~ 1e-13, below 1/255).
-HIDDEN_LOGIT = -30.0
-
 # A pixel is "explained" by the map when it renders opaque and at the right depth.
 EXPLAINED_ALPHA = 0.95
 EXPLAINED_DEPTH_FRAC = 0.05
@@ -111,25 +108,27 @@ class Mapper:
         scales = 0.5 * np.sqrt(factor) * z / intr.fx
         return GaussianMap.from_points(pts, colors, scales, kf.id_image.reshape(-1)[pick], keyframe_id=kf.index)
 
-    def unexplained(self, gmap: GaussianMap, kf: Keyframe) -> Tensor:
-        """[H, W] bool: valid, non-excluded pixels the map does not render well yet."""
-        valid = kf.depth_m > 0
-        keep = valid & ~torch.isin(kf.id_image, torch.tensor(sorted(kf.excluded_ids), dtype=torch.int64))
+    @staticmethod
+    def usable_pixels(kf: Keyframe, excluded_ids: set[int]) -> Tensor:
+        """[H, W] bool: pixels with valid depth that belong to none of ``excluded_ids``."""
+        excluded = torch.tensor(sorted(excluded_ids), dtype=torch.int64)
+        return (kf.depth_m > 0) & ~torch.isin(kf.id_image, excluded)
+
+    def unexplained(self, gmap: GaussianMap, kf: Keyframe, candidates: Tensor) -> Tensor:
+        """[H, W] bool: the ``candidates`` pixels the map does not render well yet."""
         if len(gmap) == 0:
-            return keep
+            return candidates
         with torch.no_grad():
             out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
         explained = (out.alpha > EXPLAINED_ALPHA) & ((out.depth - kf.depth_m).abs() < EXPLAINED_DEPTH_FRAC * kf.depth_m)
-        return keep & ~explained
+        return candidates & ~explained
 
     # ------------------------------------------------------------------ optimisation
 
     def _optimise(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
-                  rng: torch.Generator, hidden: Tensor | None = None, trainable: Tensor | None = None,
-                  only_id: int | None = None) -> float:
+                  rng: torch.Generator, trainable: Tensor | None = None, only_id: int | None = None) -> float:
         """Adam over the map on ``keyframes`` (the newest every other iteration).
 
-        hidden: Tensor     # [N] bool: Gaussians left out of every render (probation objects)
         trainable: Tensor  # [N] bool: the only Gaussians that get updates (None = all)
         only_id            # fit only the pixels of this object (probation fit) instead of
                            # all pixels but the excluded objects'
@@ -150,18 +149,12 @@ class Mapper:
         frozen = None if trainable is None else ~trainable
         newest = keyframes[-1]
         loss_value = float("nan")
-        from gassidy_core.render import render
-
         for it in range(iters):
             # Alternate the newest keyframe with a random one of the window: the new
             # region gets most updates, older views keep it consistent.
             kf = newest if (it % 2 == 0 or len(keyframes) == 1) else keyframes[
                 int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
-            opac = gmap.opacity_logits
-            if hidden is not None:
-                opac = torch.where(hidden, torch.full_like(opac, HIDDEN_LOGIT), opac)
-            out = render(gmap.means, gmap.quats, gmap.log_scales, gmap.colors, opac, kf.T_w2c, self.intrinsics,
-                         self.render_settings)
+            out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
             if only_id is not None:
                 ids, excl = (kf.id_image == only_id).to(torch.int64), {0}
             else:
@@ -207,8 +200,7 @@ class Mapper:
         """Seed the empty map from the first frame and fit it (``init_iters``)."""
         t0 = time.perf_counter()
         self.window = [kf]
-        valid = (kf.depth_m > 0) & ~torch.isin(kf.id_image, torch.tensor(sorted(kf.excluded_ids), dtype=torch.int64))
-        new = self.seed_gaussians(kf, self.cfg.downsample_first, valid)
+        new = self.seed_gaussians(kf, self.cfg.downsample_first, self.usable_pixels(kf, kf.excluded_ids))
         gmap.add(new)
         rng = torch.Generator().manual_seed(self.seed)
         loss = self._optimise(gmap, self.window, self.cfg.init_iters, kf.excluded_ids, rng)
@@ -222,9 +214,8 @@ class Mapper:
         # SPEC §5: Gaussians from the keyframe's valid, non-dynamic pixels (1 in
         # downsample_keyframe); plus, where the map does not explain the view yet (new or
         # disoccluded surface), the first frame's density, so such regions are covered.
-        keep = (kf.depth_m > 0) & ~torch.isin(kf.id_image, torch.tensor(sorted(excluded_now | kf.excluded_ids),
-                                                                          dtype=torch.int64))
-        todo = self.unexplained(gmap, kf) & keep
+        keep = self.usable_pixels(kf, excluded_now | kf.excluded_ids)
+        todo = self.unexplained(gmap, kf, keep)
         n_new = 0
         for candidates, factor in ((keep, self.cfg.downsample_keyframe), (todo, self.cfg.downsample_first)):
             if bool(candidates.any()):

@@ -27,7 +27,7 @@ from gassidy_core.config import GassidyConfig
 from gassidy_core.data.frame import Frame
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_inverse
-from gassidy_core.render import RenderOutput, RenderSettings, render_map
+from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify
 from gassidy_core.slam.events import EventBus, FrameProcessed, KeyframeAdded, ObjectDecision
@@ -116,8 +116,6 @@ class SlamSystem:
         sel = g.select_objects(excluded) if excluded else torch.zeros(len(g), dtype=torch.bool)
         indicator = sel.to(g.colors.dtype)[:, None].expand(-1, 3).contiguous()
         with torch.no_grad():
-            from gassidy_core.render import render
-
             out = render(g.means, g.quats, g.log_scales, indicator, g.opacity_logits, T_w2c.to(torch.float32),
                          self.intrinsics, self.render_settings)
         unusable = (out.alpha < UNCOVERED_ALPHA).numpy()
