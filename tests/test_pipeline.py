@@ -92,7 +92,7 @@ class FakeSystem:
         self.exclude, self.on_frame = exclude, on_frame
         self.seen_instances: list = []
 
-    def process(self, frame, instances, *, flags=(), timing_ms=None):
+    def process(self, frame, instances, *, flags=(), timing_ms=None, params_changed=()):
         if self.on_frame is not None:
             self.on_frame(frame.index)
         self.seen_instances.append(instances)
@@ -102,7 +102,7 @@ class FakeSystem:
                                   self.exclude(frame.index, i.id), 0, 0, [0.0]) for i in instances or []]
         timing = {**(timing_ms or {}), "coarse": float(frame.index)}
         event = FrameProcessed(frame.index, frame.timestamp, pose, frame.index == 0, 0.9, 0.999, objects, [],
-                               (5, 5), timing, list(flags))
+                               (5, 5), timing, list(flags), params_changed=list(params_changed))
         self.poses_c2w.append(pose)
         self.bus.publish(event)
         return event

@@ -28,6 +28,7 @@ __all__ = [
     "FrameProcessed",
     "KeyframeAdded",
     "MapChanged",
+    "MapSnapshot",
     "RunStarted",
     "RunFinished",
     "Event",
@@ -91,6 +92,7 @@ class FrameProcessed:
     n_gaussians: int = 0
     n_keyframes: int = 0
     images: FrameImages | None = None
+    params_changed: list[str] = field(default_factory=list)  # "section.key=value" applied from this frame
 
 
 @dataclass
@@ -113,11 +115,31 @@ class MapChanged:
 
 
 @dataclass
+class MapSnapshot:
+    """A copy of the Gaussian map for display, published after each keyframe's mapping
+    (and after initialisation) when a consumer asked for it (``run_sequence(...,
+    map_snapshots=True)``). Activated values, not logits; float32 numpy arrays."""
+
+    frame: int
+    means: np.ndarray          # [N, 3] world positions, metres
+    covariances: np.ndarray    # [N, 3, 3] world covariances, m^2
+    colors: np.ndarray         # [N, 3] RGB in 0..1
+    opacities: np.ndarray      # [N] in 0..1
+    object_ids: np.ndarray     # [N] int32, 0 = background
+    excluded_ids: list[int]    # objects the lifecycle keeps out of the map right now
+
+
+@dataclass
 class RunStarted:
     config: dict[str, Any]     # gassidy_core.config.config_to_dict of the resolved config
     sequence: str              # dataset short name or path
     n_frames: int              # frames that will be processed (after start / stride)
     has_ground_truth: bool
+    intrinsics: dict[str, float] = field(default_factory=dict)  # fx fy cx cy width height (processing)
+    # Ground truth in its own world frame (the estimate's world is the first frame's camera:
+    # align by the ground-truth pose nearest the first frame's timestamp). None without.
+    gt_timestamps: np.ndarray | None = None   # [M] seconds
+    gt_poses_c2w: np.ndarray | None = None    # [M, 4, 4] float64
 
 
 @dataclass
@@ -128,7 +150,7 @@ class RunFinished:
     error: str | None = None   # the message of the error that ended the run
 
 
-Event = FrameProcessed | KeyframeAdded | MapChanged | RunStarted | RunFinished
+Event = FrameProcessed | KeyframeAdded | MapChanged | MapSnapshot | RunStarted | RunFinished
 
 Callback = Callable[[Any], None]
 

@@ -71,7 +71,10 @@ METRICS_FILE = "metrics.json"
 MAP_FILE = "map.ply"
 
 #: The keys of every decisions.jsonl line, in file order.
-DECISION_KEYS = ("frame", "timestamp", "keyframe", "lambda", "theta", "objects", "timing_ms", "flags", "iterations")
+DECISION_KEYS = (
+    "frame", "timestamp", "keyframe", "lambda", "theta", "objects", "timing_ms", "flags", "iterations",
+    "params_changed",  # "section.key=value" changed during the run (viewer controls), applied from this frame
+)  # fmt: skip
 #: The keys of every object in a line's ``objects`` list, in file order.
 OBJECT_KEYS = (
     "id", "class", "p_dynamic", "dynamic_now", "excluded", "loss_flow", "static_streak", "frames_until_return",
@@ -106,6 +109,7 @@ def decision_record(event: FrameProcessed) -> dict[str, Any]:
         "timing_ms": {str(k): float(v) for k, v in event.timing_ms.items()},
         "flags": [str(f) for f in event.flags],
         "iterations": {"coarse": int(coarse), "fine": int(fine)},
+        "params_changed": [str(c) for c in event.params_changed],
     }
     return json_ready(record)
 

@@ -31,6 +31,7 @@ from gassidy_core.data.frame import Frame
 from gassidy_core.errors import DatasetError, GassidyError
 from gassidy_core.eval.decisions import FrameLabels, load_labels
 from gassidy_core.segmentation.base import Instance, Segmenter
+from gassidy_core.slam.control import RunControl, config_changes
 from gassidy_core.slam.events import EventBus, RunFinished, RunStarted
 from gassidy_core.slam.metrics import IMAGE_EVERY, RunMetrics, as_eval_trajectory
 from gassidy_core.slam.outputs import RunWriter
@@ -183,7 +184,8 @@ def _progress_bar(total: int, name: str, enabled: bool):
 def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConfig, out_dir: str | Path, *,
                  bus: EventBus | None = None, progress: bool = True, stop: threading.Event | None = None,
                  system_factory: Callable[..., Any] | None = None,
-                 labels: dict[str, FrameLabels] | None = None) -> RunSummary:
+                 labels: dict[str, FrameLabels] | None = None, control: RunControl | None = None,
+                 thumbnail_width: int = 0, map_snapshots: bool = False) -> RunSummary:
     """Run the SLAM system over ``dataset`` and write ``out_dir`` (see the module docstring).
 
     ``segmenter``: instance source, or None for no objects; with ``slam.dynamic: false``
@@ -193,7 +195,10 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
     current frame. ``system_factory(cfg, intrinsics, bus, gt_trajectory)`` builds the
     system (default :class:`~gassidy_core.slam.system.SlamSystem`). ``labels``: ground
     truth motion labels by rgb stem (default: the folder's labels.json, or each synthetic
-    frame's own).
+    frame's own). ``control``: pause / step / stop and live config changes from another
+    thread (:class:`~gassidy_core.slam.control.RunControl`); changes apply from the next
+    frame and are recorded in that frame's ``params_changed``. ``thumbnail_width`` > 0 and
+    ``map_snapshots`` make the events carry images and map copies for a viewer.
     Returns the :class:`RunSummary`; raises GassidyError after closing the outputs when
     the dataset fails mid-sequence.
     """
@@ -214,18 +219,34 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
     t_loop = time.perf_counter()
     try:
         system = (system_factory or _default_system)(cfg, dataset.intrinsics, bus, gt)
-        bus.publish(RunStarted(config_to_dict(cfg), dataset.name, n_total, gt is not None))
+        system.thumbnail_width, system.map_snapshots = int(thumbnail_width), bool(map_snapshots)
+        if control is not None:
+            control.start(cfg)
+        bus.publish(_run_started(cfg, dataset, n_total))
         from gassidy_core.data.prefetch import Prefetcher
 
         prefetch = Prefetcher(dataset, depth=cfg.data.prefetch)
         frames = iter(prefetch)
         t_loop = time.perf_counter()
+        base_stride, skip = cfg.data.stride, 0
         with _progress_bar(n_total, dataset.name, progress) as bar:
             while True:
-                if stop is not None and stop.is_set():
+                if (stop is not None and stop.is_set()) or (control is not None and not control.wait_for_frame()):
                     interrupted = True
                     break
+                changed: list[str] = []
+                new_cfg = control.take_config() if control is not None else None
+                if new_cfg is not None:
+                    changed = config_changes(cfg, new_cfg)
+                    cfg = new_cfg
+                    system.apply_config(cfg)
+                    log.info("frame %d on: %s", metrics.n_frames, ", ".join(changed) or "no change")
                 t0 = time.perf_counter()
+                # A live data.stride is relative to the stride the dataset was opened with.
+                for _ in range(skip):
+                    if next(frames, None) is None:
+                        break
+                skip = max(cfg.data.stride // base_stride, 1) - 1
                 frame = next(frames, None)
                 if frame is None:
                     break
@@ -238,7 +259,7 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
                     if seg_ms is not None:
                         timing["segmentation"] = seg_ms
                 event = system.process(frame, instances if cfg.slam.dynamic else None, flags=flags,
-                                       timing_ms=timing)
+                                       timing_ms=timing, params_changed=changed)
                 metrics.add_frame(frame, event, instances, frame_labels, system.render_view)
                 bar.update(1)
                 if event.ate_cm_so_far is not None:
@@ -262,6 +283,16 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
     if fault is not None:
         raise fault
     return RunSummary(out_dir, metrics.n_frames, summary_metrics, interrupted, error)
+
+
+def _run_started(cfg: GassidyConfig, dataset: Dataset, n_frames: int) -> RunStarted:
+    k = dataset.intrinsics
+    gt = dataset.gt_trajectory()
+    return RunStarted(
+        config_to_dict(cfg), dataset.name, n_frames, gt is not None,
+        intrinsics={"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height},
+        gt_timestamps=None if gt is None else np.asarray(gt.timestamps, np.float64),
+        gt_poses_c2w=None if gt is None else np.asarray(gt.poses_c2w, np.float64))
 
 
 def _finish(writer: RunWriter, bus: EventBus, system, metrics: RunMetrics, wall_s: float,

@@ -30,7 +30,7 @@ from gassidy_core.geometry import se3_inverse
 from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify
-from gassidy_core.slam.events import EventBus, FrameProcessed, KeyframeAdded, ObjectDecision
+from gassidy_core.slam.events import EventBus, FrameImages, FrameProcessed, KeyframeAdded, MapSnapshot, ObjectDecision
 from gassidy_core.slam.keyframes import KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda
 from gassidy_core.slam.mapping import Keyframe, Mapper
@@ -54,6 +54,32 @@ def id_image_from_instances(instances: Iterable[Instance], shape: tuple[int, int
     return ids
 
 
+def _resize(image: np.ndarray, width: int, interpolation: int) -> np.ndarray:
+    import cv2
+
+    h, w = image.shape[:2]
+    if w <= width:
+        return image
+    return cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=interpolation)
+
+
+def frame_thumbnails(rgb: np.ndarray, rendered: RenderOutput | None, id_image: np.ndarray, width: int) -> FrameImages:
+    """Small uint8 copies of the frame, its render and its object ids for a viewer."""
+    import cv2
+
+    images = FrameImages(rgb=_resize(np.ascontiguousarray(rgb), width, cv2.INTER_AREA).copy(),
+                         mask_ids=_resize((id_image % 256).astype(np.uint8), width, cv2.INTER_NEAREST).copy())
+    if rendered is not None:
+        color = (rendered.color.detach().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        images.rendered = _resize(color, width, cv2.INTER_AREA)
+        depth = rendered.depth.detach().numpy()
+        valid = depth > 0
+        top = float(np.percentile(depth[valid], 99)) if valid.any() else 1.0
+        scaled = np.where(valid, 255.0 - np.clip(depth / max(top, 1e-6), 0, 1) * 230.0, 0.0)  # near = bright
+        images.depth = _resize(scaled.astype(np.uint8), width, cv2.INTER_AREA)
+    return images
+
+
 class SlamSystem:
     def __init__(self, cfg: GassidyConfig, intrinsics: Intrinsics, bus: EventBus | None = None, gt_trajectory=None):
         self.bus = bus or EventBus()
@@ -65,6 +91,9 @@ class SlamSystem:
         self.class_names: dict[int, str] = {}
         self.n_keyframes = 0
         self._ate_cm: float | None = None
+        # What a live consumer (the viewer) asked the events to carry; off for headless runs.
+        self.thumbnail_width = 0      # > 0: FrameProcessed.images at most this wide
+        self.map_snapshots = False    # MapSnapshot after each keyframe's mapping
         self.apply_config(cfg)
         self.lifecycle = LifecycleTable(cfg.dynamics.static_frames_to_return)
         self.selector = KeyframeSelector.from_config(cfg.keyframes)
@@ -138,10 +167,26 @@ class SlamSystem:
                 self._ate_warned = True
                 log.warning("running ATE unavailable: %s: %s", type(exc).__name__, exc)
 
+    def map_snapshot(self, frame_index: int, excluded: Iterable[int] = ()) -> MapSnapshot:
+        """A display copy of the map (activated parameters, world covariances)."""
+        from gassidy_core.geometry import quat_to_rotmat
+
+        g = self.gaussians
+        with torch.no_grad():
+            R = quat_to_rotmat(torch.nn.functional.normalize(g.quats, dim=-1))
+            S = torch.exp(g.log_scales)
+            M = R * S[:, None, :]
+            cov = M @ M.transpose(1, 2)
+            return MapSnapshot(
+                frame=frame_index, means=g.means.numpy().astype(np.float32).copy(),
+                covariances=cov.numpy().astype(np.float32), colors=g.colors.clamp(0, 1).numpy().astype(np.float32).copy(),
+                opacities=torch.sigmoid(g.opacity_logits).reshape(-1).numpy().astype(np.float32),
+                object_ids=g.object_ids.numpy().astype(np.int32), excluded_ids=sorted(int(i) for i in excluded))
+
     # ------------------------------------------------------------------ the frame
 
     def process(self, frame: Frame, instances: list[Instance] | None, *, flags: Iterable[str] = (),
-                timing_ms: dict[str, float] | None = None) -> FrameProcessed:
+                timing_ms: dict[str, float] | None = None, params_changed: Iterable[str] = ()) -> FrameProcessed:
         cfg = self.cfg
         t_start = time.perf_counter()
         timing = dict(timing_ms or {})
@@ -229,6 +274,8 @@ class SlamSystem:
                 self.n_keyframes = 1
             self.bus.publish(KeyframeAdded(frame.index, self.n_keyframes - 1, pose_c2w, stats.n_new,
                                            stats.n_pruned_dynamic))
+            if self.map_snapshots:
+                self.bus.publish(self.map_snapshot(frame.index, excluded))
 
         objects = []
         for oid in present:
@@ -249,7 +296,11 @@ class SlamSystem:
             lambda_a=lam, theta=cfg.dynamics.theta, objects=objects,
             background_loss_flow=[float(v) for v in flows.flow(0)] if flows is not None else [],
             iterations=iters, timing_ms=timing, flags=flags, ate_cm_so_far=self._ate_cm,
-            n_gaussians=len(self.gaussians), n_keyframes=self.n_keyframes,
+            n_gaussians=len(self.gaussians), n_keyframes=self.n_keyframes, params_changed=list(params_changed),
         )
+        if self.thumbnail_width > 0:
+            t0 = time.perf_counter()
+            event.images = frame_thumbnails(frame.rgb, last_render, id_image, self.thumbnail_width)
+            timing["thumbnails"] = (time.perf_counter() - t0) * 1e3
         self.bus.publish(event)
         return event
