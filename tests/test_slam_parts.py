@@ -160,6 +160,58 @@ def test_component_losses_id_image_order_absent_and_unlisted_ids() -> None:
     torch.testing.assert_close(got_sparse, got, equal_nan=True)
 
 
+def test_compiled_id_image_sums_match_the_naive_loop_in_value_and_gradient(monkeypatch) -> None:
+    """The tracker's fast path (float32 id image -> one compiled pass each way) against
+    plain masked means in float64: absent and unlisted ids, NaN and missing depth, a set
+    without any valid depth, weights of both signs, an empty set's NaN dropped."""
+    from gassidy_core.render.cpu import available
+    from gassidy_core.slam import losses
+
+    if not available():
+        pytest.skip("the compiled CPU kernels cannot be built here (no C++ compiler)")
+    rr64, rd64, rgb64, depth64 = _images(seed=5)
+    ids = torch.zeros(H, W, dtype=torch.int64)
+    ids[1:5, 1:6] = 7
+    ids[6:11, 8:15] = 3
+    ids[0, 5:12] = 9                      # unlisted: in no reported set
+    ids[11, :] = 4
+    depth64[11, :] = 0.0                  # object 4 has no valid depth: photometric only
+    order = [7, 42, 3, 4]                 # 42 absent -> NaN
+    weights = torch.tensor([1.0, 0.5, 2.0, -1.5, 0.75], dtype=torch.float64)
+    calls = []
+    real = losses._SegmentSums.forward
+    monkeypatch.setattr(losses._SegmentSums, "forward", staticmethod(lambda *a: calls.append(1) or real(*a)))
+
+    def run(dtype, fn):
+        a = rr64.to(dtype).clone().requires_grad_()
+        b = rd64.to(dtype).clone().requires_grad_()
+        out = fn(a, b, rgb64.to(dtype), depth64.to(dtype))
+        (torch.nan_to_num(out, nan=0.0) * weights.to(dtype)).sum().backward()
+        return out.double(), a.grad.double(), b.grad.double()
+
+    sets = pixel_sets(ids, order)
+    fast = run(torch.float32, lambda a, b, c, d: component_losses(a, b, c, d, sets, 0.85))
+    assert calls, "the compiled path was not taken for a float32 id image"
+
+    def naive(a, b, c, d):
+        masks = [ids == 0] + [ids == o for o in order]
+        return torch.stack([_naive_loss(a, b, c, d, m, 0.85) for m in masks])
+
+    want = run(torch.float64, naive)
+    torch.testing.assert_close(fast[0], want[0], rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert torch.isnan(fast[0][2]) and not torch.isnan(fast[0][[0, 1, 3, 4]]).any()
+    torch.testing.assert_close(fast[1], want[1], rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(fast[2], want[2], rtol=1e-4, atol=1e-7)
+    assert torch.isfinite(fast[2]).all()
+
+    monkeypatch.setattr(losses, "USE_COMPILED_SUMS", False)   # the PyTorch path agrees too
+    n_calls = len(calls)
+    torch_path = run(torch.float32, lambda a, b, c, d: component_losses(a, b, c, d, sets, 0.85))
+    assert len(calls) == n_calls
+    for x, y in zip(fast, torch_path):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6, equal_nan=True)
+
+
 def test_component_losses_empty_set_is_nan_with_finite_gradients() -> None:
     rr, rd, rgb, depth = _images(seed=3)
     masks = torch.zeros(2, H, W, dtype=torch.bool)

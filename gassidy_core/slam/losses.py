@@ -16,7 +16,10 @@ Conventions shared by every function here:
 - a set with no valid depth pixel falls back to the photometric term (its lambda is 1),
   so a frame without depth is still tracked (SPEC §9);
 - everything is computed with segment sums (``index_add_`` or one matrix product) in a
-  single pass over the pixels: these run every tracking iteration.
+  single pass over the pixels: these run every tracking iteration. On the CPU, an id
+  image's sums (the tracker's case) go through one compiled pass forward and one backward
+  (``render/cpu/segment_losses.cpp``) instead of ~15 PyTorch ops and their autograd
+  nodes; the PyTorch path is the reference the tests hold it to.
 """
 from __future__ import annotations
 
@@ -242,6 +245,9 @@ def component_losses(
     sets = masks if isinstance(masks, PixelSets) else pixel_sets(masks, object_ids, rendered_depth.dtype)
     if sets.shape != (h, w):
         raise ValueError(f"component_losses: masks are {sets.shape[0]}x{sets.shape[1]}, the images {h}x{w}")
+    if sets.slots is not None and _use_compiled(rendered_rgb, rendered_depth, rgb, depth):
+        sums = _SegmentSums.apply(rendered_rgb, rendered_depth, rgb, depth, sets.slots, sets.n_objects + 1)
+        return _combine(sums.to(rendered_depth.dtype), lam)
     terms = _pixel_terms(rendered_rgb, rendered_depth, rgb, depth)  # [HW, 4]
     if sets.member is not None:
         # One matrix product gives every set's sums; overlapping masks count in each.
@@ -250,6 +256,43 @@ def component_losses(
         slots = sets.slots.to(terms.device)
         sums = terms.new_zeros(sets.n_objects + 2, 4).index_add_(0, slots, terms)[:-1]  # drop "other"
     return _combine(sums, lam)
+
+
+#: Set False to force the PyTorch path (the tests compare the two).
+USE_COMPILED_SUMS = True
+
+
+def _compiled():
+    from gassidy_core.render.cpu import load_extension
+
+    try:
+        return load_extension()
+    except RuntimeError:
+        return None
+
+
+def _use_compiled(*tensors: Tensor) -> bool:
+    return (USE_COMPILED_SUMS and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+            and _compiled() is not None)
+
+
+class _SegmentSums(torch.autograd.Function):
+    """The [n_sets, 4] segment sums of :func:`_pixel_terms` in one compiled pass
+    (forward and backward); gradient to the rendered colour and depth only."""
+
+    @staticmethod
+    def forward(ctx, rendered_rgb: Tensor, rendered_depth: Tensor, rgb: Tensor, depth: Tensor, slots: Tensor,
+                n_sets: int) -> Tensor:
+        args = (rendered_rgb.detach().contiguous(), rendered_depth.detach().contiguous(), rgb.contiguous(),
+                depth.contiguous(), slots.contiguous())
+        ctx.save_for_backward(*args)
+        return _compiled().segment_sums_forward(*args, int(n_sets))  # [n_sets, 4] float64
+
+    @staticmethod
+    def backward(ctx, grad_sums: Tensor):
+        rr, rd, rgb, depth, slots = ctx.saved_tensors
+        g_rgb, g_depth = _compiled().segment_sums_backward(grad_sums.contiguous(), rr, rd, rgb, depth, slots)
+        return g_rgb.view_as(rr), g_depth.view_as(rd), None, None, None, None
 
 
 def masked_loss(

@@ -1,4 +1,6 @@
-"""The compiled CPU rasterizer (rasterizer.cpp), built on first use and cached.
+"""The compiled CPU kernels, built on first use and cached: the rasterizer
+(rasterizer.cpp, which also holds the Python bindings) and the per-pixel-set loss sums of
+tracking (segment_losses.cpp).
 
 Built with ``torch.utils.cpp_extension.load`` (ninja) into torch's extension cache. The
 build is specialised to this CPU (``-march=native``), so the cache key includes a hash of
@@ -17,7 +19,7 @@ from pathlib import Path
 
 log = logging.getLogger("gassidy.render")
 
-_SOURCE = Path(__file__).with_name("rasterizer.cpp")
+_SOURCES = tuple(Path(__file__).with_name(n) for n in ("rasterizer.cpp", "segment_losses.cpp"))
 _lock = threading.Lock()
 _module = None
 _error: str | None = None
@@ -32,7 +34,7 @@ def _cpu_tag() -> str:
                 break
     except OSError:
         pass
-    digest = hashlib.sha1(flags.encode() + _SOURCE.read_bytes()).hexdigest()[:10]
+    digest = hashlib.sha1(flags.encode() + b"".join(p.read_bytes() for p in _SOURCES)).hexdigest()[:10]
     return digest
 
 
@@ -57,7 +59,7 @@ def load_extension():
             log.info("building the CPU rasterizer (first use only, ~1 min)...")
             _module = load(
                 name=f"gassidy_cpu_raster_{_cpu_tag()}",
-                sources=[str(_SOURCE)],
+                sources=[str(p) for p in _SOURCES],
                 extra_cflags=["-O3", "-march=native", "-fopenmp", "-fno-math-errno"],
                 extra_ldflags=["-fopenmp"],
                 verbose=False,

@@ -702,7 +702,15 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
   return {g_means, g_quats, g_logs, g_colors, g_opac, g_view};
 }
 
+// segment_losses.cpp (compiled into the same extension)
+torch::Tensor segment_sums_forward(torch::Tensor rgb_r, torch::Tensor depth_r, torch::Tensor rgb, torch::Tensor depth,
+                                   torch::Tensor slots, int64_t n_slots);
+std::vector<torch::Tensor> segment_sums_backward(torch::Tensor grad_sums, torch::Tensor rgb_r, torch::Tensor depth_r,
+                                                 torch::Tensor rgb, torch::Tensor depth, torch::Tensor slots);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "Gassidy CPU rasterizer forward");
   m.def("backward", &backward, "Gassidy CPU rasterizer backward");
+  m.def("segment_sums_forward", &segment_sums_forward, "per-pixel-set sums of the tracking loss terms");
+  m.def("segment_sums_backward", &segment_sums_backward, "gradient of segment_sums_forward");
 }
