@@ -147,6 +147,19 @@ def associate(first: Sequence[float], second: Sequence[float],
     return matches
 
 
+def _first_unpaired(rgb: list[tuple[float, str]], depth: list[tuple[float, str]],
+                    pairs: list[tuple[int, int]]) -> str:
+    """' (first: rgb <t> <file>, depth <t> <file>)' naming the earliest entry of each list
+    left without a partner, so that the user can find the gap."""
+    parts = []
+    for name, entries, used in (("rgb", rgb, {i for i, _ in pairs}), ("depth", depth, {j for _, j in pairs})):
+        lone = [k for k in range(len(entries)) if k not in used]
+        if lone:
+            t, f = entries[min(lone, key=lambda k: entries[k][0])]
+            parts.append(f"{name} {t:.6f} {f}")
+    return f" (first: {', '.join(parts)})" if parts else ""
+
+
 # ---------------------------------------------------------------------------------------
 # poses
 # ---------------------------------------------------------------------------------------
@@ -371,8 +384,8 @@ class TUMDataset(Dataset):
 
     Association: rgb.txt and depth.txt are paired with :func:`associate` (|Δt| < ``max_dt``,
     default 0.02 s, greedy like TUM's associate.py); no pair at all -> DatasetError naming
-    both files; unmatched entries are dropped with one warning counting them. With no
-    rgb.txt/depth.txt an ``associations.txt`` is used as it stands.
+    both files; unmatched entries are dropped with one warning counting them and naming the
+    first of each list. With no rgb.txt/depth.txt an ``associations.txt`` is used as it stands.
 
     Ground truth: ``groundtruth.txt`` if present (else ``has_ground_truth`` is False and every
     ``gt_pose_c2w`` None); per frame at the rgb timestamp by :class:`PoseLookup` (interpolated
@@ -440,8 +453,9 @@ class TUMDataset(Dataset):
                     f"{rgb[0][0]:.6f}..{rgb[-1][0]:.6f}) lies within {self.max_dt} s of one of "
                     f"{depth_txt} ({len(depth)} entries, {depth[0][0]:.6f}..{depth[-1][0]:.6f})")
             if len(pairs) < max(len(rgb), len(depth)):
-                log.warning("%s: %d rgb and %d depth entries have no partner within %.3f s; dropped",
-                            self.root, len(rgb) - len(pairs), len(depth) - len(pairs), self.max_dt)
+                log.warning("%s: %d rgb and %d depth entries have no partner within %.3f s; dropped%s",
+                            self.root, len(rgb) - len(pairs), len(depth) - len(pairs), self.max_dt,
+                            _first_unpaired(rgb, depth, pairs))
             recs = [FrameRecord(rgb[i][0], self.root / rgb[i][1], depth[j][0], self.root / depth[j][1])
                     for i, j in pairs]
         elif assoc_txt.is_file():

@@ -89,6 +89,8 @@ class MaskFolderSegmenter(Segmenter):
 
     ``resize_to_frame``: when the frame was resampled (processing resolution), resize the
     masks with nearest-neighbour instead of rejecting the size mismatch (default: reject).
+    Only a mask with the frame's aspect ratio is resized: one of another shape belongs to
+    other images, and stretching it would put the objects in the wrong place.
     """
 
     def __init__(self, mask_dir: str | os.PathLike, resize_to_frame: bool = False):
@@ -126,6 +128,14 @@ class MaskFolderSegmenter(Segmenter):
                 raise SegmentationError(
                     f"{path}: mask is {labels.shape[1]}x{labels.shape[0]} (WxH) but frame "
                     f"{frame.stem} is {w}x{h}"
+                )
+            mh, mw = labels.shape
+            # The processing size is the source size scaled with rounding, so a mask of the
+            # source images maps onto the frame to within a pixel in one direction.
+            if abs(mh * w / mw - h) > 1.0 and abs(mw * h / mh - w) > 1.0:
+                raise SegmentationError(
+                    f"{path}: mask is {mw}x{mh} (WxH), not the aspect ratio of frame "
+                    f"{frame.stem} ({w}x{h} after resizing); masks must match the rgb images"
                 )
             labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
         ids = np.unique(labels)

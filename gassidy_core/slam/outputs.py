@@ -221,6 +221,9 @@ class RunWriter:
 
     def write_frame(self, event: FrameProcessed) -> None:
         """Append the frame's trajectory and decision lines (each one whole write)."""
+        # The decision line first: an interrupt between the two writes then leaves a frame
+        # without a pose (as a non-finite pose does), never a pose without its decisions.
+        self._decisions.write_line(json.dumps(decision_record(event), allow_nan=False) + "\n")
         line = _trajectory_line(event)
         if line is None:
             # A non-finite pose would make the whole file unreadable for evo; the
@@ -228,7 +231,6 @@ class RunWriter:
             log.error("frame %d: pose is not a finite 4x4 matrix; no trajectory line written", event.frame)
         else:
             self._trajectory.write_line(line)
-        self._decisions.write_line(json.dumps(decision_record(event), allow_nan=False) + "\n")
         self.n_frames += 1
         if self.n_frames % self.fsync_every == 0:
             self._sync()
