@@ -10,4 +10,6 @@ COMMAND_MODULES = [
     "app.commands.config_cmd",
     "app.commands.eval_cmd",
     "app.commands.run",
+    "app.commands.bench",
+    "app.commands.sweep",
 ]

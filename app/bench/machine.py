@@ -1,0 +1,97 @@
+"""Where and from what a benchmark ran: CPU, cores, torch, the renderer backend, git.
+
+``benchmarks/*.py`` and `gassidy bench` / `gassidy sweep` describe their machine with the
+same function, so records from either compare.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+from pathlib import Path
+from typing import Any
+
+__all__ = ["cpu_model", "machine_info", "git_info"]
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def cpu_model() -> str:
+    """The CPU's marketing name (/proc/cpuinfo on Linux), else what platform knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def _cpu_flags() -> list[str]:
+    """The vector extensions the C++ kernel can use (they explain most speed differences)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return []
+    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
+    return [f for f in ("avx2", "fma", "avx512f") if f in flags]
+
+
+def machine_info(render_backend: str = "auto") -> dict[str, Any]:
+    """CPU, cores, memory, OS, Python, torch (version, threads, CUDA) and the renderer
+    backend ``render_backend`` resolves to on this machine's default device (loading the
+    C++ kernel if needed; its build is cached)."""
+    import torch
+
+    from app.bench.runs import usable_cores
+
+    info: dict[str, Any] = {
+        "cpu": cpu_model(),
+        "cpu_flags": _cpu_flags(),
+        "logical_cores": os.cpu_count(),
+        "usable_cores": usable_cores(),
+        "memory_gb": _memory_gb(),
+        "os": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "omp_num_threads_env": os.environ.get("OMP_NUM_THREADS"),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+    try:
+        from gassidy_core.render import resolve_backend
+
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        info["render_backend"] = resolve_backend(render_backend, device)
+    except Exception as exc:  # noqa: BLE001 - the report still says what it could not find
+        info["render_backend"] = f"unknown ({type(exc).__name__}: {exc})"
+    return info
+
+
+def _memory_gb() -> float | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                return round(int(line.split()[1]) / 1024 ** 2, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def git_info(repo: str | Path = REPO_ROOT) -> dict[str, Any]:
+    """{"commit", "dirty", "changed"}: HEAD and the tracked files that differ from it
+    (untracked files such as outputs do not make a checkout dirty). commit None outside a
+    git checkout or without git."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, check=True,
+                              timeout=30).stdout
+
+    try:
+        commit = git("rev-parse", "HEAD").strip()
+        status = git("status", "--porcelain", "--untracked-files=no").splitlines()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None, "changed": [],
+                "note": f"{repo} is not a git checkout (or git is absent)"}
+    changed = [ln[3:] for ln in status if ln.strip()]
+    return {"commit": commit, "dirty": bool(changed), "changed": changed[:50]}

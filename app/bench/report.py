@@ -1,0 +1,273 @@
+"""report.json and report.md of a `gassidy bench`.
+
+Every number comes from a run's metrics.json (copied, never recomputed), so the report
+and `gassidy run` with the printed command line agree by construction. report.json holds
+them without the per-frame lists (those stay in each run's metrics.json, linked by path).
+
+report.json, top level: ``schema``, ``created``, ``command``, ``suite``, ``settings``
+(frames, overrides), ``machine``, ``git``, ``skipped`` [{sequence, reason}],
+``sequences`` [{sequence, kind, reference, plots, runs: {gassidy, baseline}}] where each
+run is {command, out_dir, ok, error, returncode, wall_s, frames, trajectory, images,
+decisions, speed, flags, config}, and ``total_wall_s``.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from app.bench.runs import RunResult
+
+__all__ = ["SCHEMA", "MODES", "run_record", "build_report", "write_report", "render_markdown"]
+
+SCHEMA = "gassidy-bench/1"
+MODES = ("gassidy", "baseline")
+STAGES = ("coarse", "gmm", "fine", "mapping", "segmentation", "data_wait", "total")
+
+
+def _without_per_frame(d: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    if d is None:
+        return None
+    return {k: v for k, v in d.items() if k != "per_frame"}
+
+
+def _rel(path: str | Path, base: Path) -> str:
+    """``path`` relative to the report folder (what a link in report.md needs)."""
+    return os.path.relpath(Path(path).resolve(), base.resolve())
+
+
+def run_record(result: RunResult, base: Path) -> dict[str, Any]:
+    """One run as report.json holds it (paths relative to the report's folder)."""
+    import yaml
+
+    m = result.metrics or {}
+    cfg_file = Path(result.spec.out_dir) / "config.yaml"
+    config = None
+    if cfg_file.is_file():
+        text = cfg_file.read_text()
+        config = yaml.safe_load(text)
+    return {
+        "command": result.spec.command_line(),
+        "out_dir": _rel(result.spec.out_dir, base),
+        "ok": result.ok,
+        "error": result.error,
+        "returncode": result.returncode,
+        "wall_s": result.wall_s,
+        "frames": m.get("frames"),
+        "trajectory": m.get("trajectory"),
+        "images": _without_per_frame(m.get("images")),
+        "decisions": _without_per_frame(m.get("decisions")),
+        "decisions_note": m.get("decisions_note"),
+        "speed": m.get("speed"),
+        "flags": m.get("flags"),
+        "config": config,
+    }
+
+
+def build_report(*, command: str, suite: str, settings: Mapping[str, Any], machine: Mapping[str, Any],
+                 git: Mapping[str, Any], skipped: Sequence[tuple[str, str]], sequences: Sequence[Mapping[str, Any]],
+                 created: str, total_wall_s: float) -> dict[str, Any]:
+    """``sequences``: [{sequence, kind, reference, plots, runs: {mode: run_record}}]."""
+    return {
+        "schema": SCHEMA,
+        "created": created,
+        "command": command,
+        "suite": suite,
+        "settings": dict(settings),
+        "machine": dict(machine),
+        "git": dict(git),
+        "skipped": [{"sequence": s, "reason": r} for s, r in skipped],
+        "sequences": list(sequences),
+        "total_wall_s": total_wall_s,
+    }
+
+
+def write_report(report: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    js, md = out / "report.json", out / "report.md"
+    tmp = js.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+    tmp.replace(js)
+    md.write_text(render_markdown(report))
+    return md, js
+
+
+# ----------------------------------------------------------------------------- markdown
+
+
+def _f(v: Any, digits: int = 2) -> str:
+    return "—" if v is None else f"{float(v):.{digits}f}"
+
+
+def _get(d: Mapping[str, Any] | None, *keys: str) -> Any:
+    for k in keys:
+        if not isinstance(d, Mapping):
+            return None
+        d = d.get(k)
+    return d
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], right_from: int = 1) -> list[str]:
+    align = ["---" if i < right_from else "---:" for i in range(len(header))]
+    return ["| " + " | ".join(header) + " |", "| " + " | ".join(align) + " |",
+            *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def _ref_ate(seq: Mapping[str, Any], method: str) -> str:
+    r = _get(seq, "reference", "ate", method)
+    return "—" if r is None else f"{r['ate_rmse_cm']:.1f} / {r['ate_std_cm']:.1f}"
+
+
+def _tracking_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
+    rows = []
+    for s in seqs:
+        g, b = s["runs"].get("gassidy"), s["runs"].get("baseline")
+        rows.append([f"`{s['sequence']}`", str(_get(g, "frames") or "—"),
+                     _f(_get(g, "trajectory", "ate_rmse_cm")), _f(_get(g, "trajectory", "ate_std_cm")),
+                     _f(_get(b, "trajectory", "ate_rmse_cm")), _f(_get(b, "trajectory", "ate_std_cm")),
+                     _ref_ate(s, "gassidy"), _ref_ate(s, "gs_slam")])
+    return _table(["sequence", "frames", "Gassidy ATE RMSE", "Gassidy Std", "baseline ATE RMSE", "baseline Std",
+                   "paper Gassidy RMSE / Std", "paper GS-SLAM RMSE / Std"], rows)
+
+
+def _map_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
+    rows = []
+    for s in seqs:
+        ref = _get(s, "reference", "map", "gassidy")
+        ref_txt = "—" if ref is None else f"{ref['psnr_db']:.1f} / {ref['ssim']:.3f} / {ref['lpips']:.3f}"
+        for mode in MODES:
+            im = _get(s["runs"].get(mode), "images")
+            rows.append([f"`{s['sequence']}`", mode, _f(_get(im, "psnr_db")), _f(_get(im, "psnr_static_db")),
+                         _f(_get(im, "ssim"), 3), _f(_get(im, "ssim_static"), 3), _f(_get(im, "lpips"), 3),
+                         str(_get(im, "frames") or "—"), ref_txt if mode == "gassidy" else ""])
+    return _table(["sequence", "mode", "PSNR dB (all)", "PSNR dB (static)", "SSIM (all)", "SSIM (static)", "LPIPS",
+                   "frames scored", "paper Gassidy PSNR / SSIM / LPIPS"], rows, right_from=2)
+
+
+def _decision_table(seqs: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[str]]:
+    rows, notes = [], []
+    for s in seqs:
+        d = _get(s["runs"].get("gassidy"), "decisions")
+        if d is None:
+            note = _get(s["runs"].get("gassidy"), "decisions_note") or "no decisions"
+            notes.append(f"`{s['sequence']}`: {note}.")
+            continue
+        objs = "; ".join(f"{oid} {o['class']}: moving {o['frames_moving']}, excluded {o['frames_excluded']} "
+                         f"({o['frames_excluded_while_moving']} while moving)"
+                         for oid, o in (d.get("objects") or {}).items())
+        rows.append([f"`{s['sequence']}`", str(d["frames"]), _f(d.get("precision")), _f(d.get("recall")),
+                     f"{d['true_positives']} / {d['false_positives']} / {d['false_negatives']}", objs or "—"])
+    table = _table(["sequence", "labelled frames", "precision", "recall", "TP / FP / FN",
+                    "per object: frames moving, excluded (while moving)"], rows) if rows else []
+    return table, notes
+
+
+def _speed_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
+    seen = {k for s in seqs for run in s["runs"].values() for k in (_get(run, "speed", "stages_ms") or {})}
+    # the usual stages first, in pipeline order; any other stage a newer core reports after them
+    stages = [k for k in STAGES if k in seen] + sorted(seen - set(STAGES))
+    rows = []
+    for s in seqs:
+        for mode in MODES:
+            sp = _get(s["runs"].get(mode), "speed") or {}
+            st = sp.get("stages_ms") or {}
+            cells = []
+            for k in stages:
+                v = st.get(k)
+                cells.append("—" if v is None else f"{v['mean_ms']:.0f} ({v['frames']})")
+            rows.append([f"`{s['sequence']}`", mode, _f(sp.get("fps"), 3), _f(sp.get("wall_s"), 1), *cells])
+    return _table(["sequence", "mode", "fps", "loop s", *(f"{k} ms" for k in stages)], rows, right_from=2)
+
+
+def _machine_lines(r: Mapping[str, Any]) -> list[str]:
+    m, g = r["machine"], r["git"]
+    threads = r["settings"].get("threads_per_run")
+    commit = g.get("commit") or "unknown"
+    dirty = " (dirty: uncommitted changes to " + ", ".join(g.get("changed", [])[:8]) + \
+        (" …" if len(g.get("changed", [])) > 8 else "") + ")" if g.get("dirty") else ""
+    return [
+        f"- machine: {m.get('cpu')} ({', '.join(m.get('cpu_flags') or []) or 'no AVX2'}), "
+        f"{m.get('usable_cores')} usable of {m.get('logical_cores')} logical cores, {m.get('memory_gb')} GB; "
+        f"{m.get('os')}",
+        f"- torch {m.get('torch')} ({m.get('torch_threads')} threads; CUDA: {m.get('cuda') or 'none'}), "
+        f"Python {m.get('python')}, renderer backend: `{m.get('render_backend')}`; threads per run: "
+        f"{threads or 'torch default'}; runs in parallel: {r['settings'].get('jobs', 1)}",
+        f"- git commit: `{commit}`{dirty}",
+        f"- created {r['created']}; total wall time {r['total_wall_s']:.0f} s",
+    ]
+
+
+def _frames_text(st: Mapping[str, Any]) -> str:
+    if st.get("frames") is not None:
+        return f"`--frames {st['frames']}`"
+    per = st.get("frames_by_sequence") or {}
+    parts = sorted({f"`--frames {v}` ({k.split('/')[0]})" if v is not None else f"all frames ({k.split('/')[0]})"
+                    for k, v in per.items()})
+    return ", ".join(parts) or "all frames"
+
+
+def render_markdown(r: Mapping[str, Any]) -> str:
+    seqs = [s for s in r["sequences"]]
+    st = r["settings"]
+    lines = [f"# Gassidy benchmark report ({r['suite']} suite, {st.get('name', '')})", "",
+             "Reproduce with:", "", "```", r["command"], "```", ""]
+    lines += _machine_lines(r)
+    lines += ["", "## Config", "",
+              f"Each run: the dataset's config (`configs/<synthetic|tum|bonn>.yaml`), {_frames_text(st)} and "
+              + (", ".join(f"`--set {o}`" for o in st.get("overrides", [])) or "no overrides")
+              + "; the baseline adds `--baseline` (`slam.dynamic=false`). The resolved config of every run is "
+                "its `config.yaml` (and `config` in report.json). The exact commands:", ""]
+    for s in seqs:
+        for mode in MODES:
+            run = s["runs"].get(mode)
+            if run:
+                lines.append(f"- `{run['command']}`")
+    if r["skipped"]:
+        lines += ["", "## Skipped", ""]
+        lines += [f"- `{k['sequence']}`: {k['reason']}" for k in r["skipped"]]
+    failed = [(s["sequence"], m, run) for s in seqs for m, run in s["runs"].items() if run and not run["ok"]]
+    if failed:
+        lines += ["", "## Failed runs", ""]
+        lines += [f"- `{name}` {mode}: {run['error']} (exit {run['returncode']})" for name, mode, run in failed]
+
+    lines += ["", "## Tracking (as the paper's Tables I-II)", "",
+              "ATE in cm over all processed frames after SE(3) Umeyama alignment, pairs within 0.02 s. The paper's "
+              "columns are its published numbers (whole sequences at 640x480), for reference only: a bench run on "
+              "fewer frames or at a lower resolution is a different experiment.", ""]
+    lines += _tracking_table(seqs)
+    lines += ["", "## Map quality (as the paper's Table III)", "",
+              "Rendered vs input every 5th frame, over all pixels and over static pixels (pixels of no object that "
+              "moves in that frame by the ground truth, else of no excluded object). Paper: BONN only, SSIM and "
+              "LPIPS as fractions."]
+    notes = sorted({_get(run, "images", "lpips_note") for s in seqs for run in s["runs"].values()
+                    if run and _get(run, "images", "lpips") is None and _get(run, "images", "lpips_note")})
+    if notes:
+        lines.append("LPIPS: " + "; ".join(notes) + ".")
+    lines.append("")
+    lines += _map_table(seqs)
+    table, dnotes = _decision_table(seqs)
+    lines += ["", "## Dynamic-object decisions (Gassidy)", "",
+              "Per frame, the excluded ids against the ids that moved (ground-truth labels), ids in view only; "
+              "precision and recall micro-averaged over frames.", ""]
+    lines += table
+    if dnotes:
+        lines += ["", *(f"- {n}" for n in dnotes)]
+    lines += ["", "## Speed", "",
+              "fps = processed frames / wall time of the frame loop; per stage the mean ms over the frames that "
+              "ran it (their count in brackets; mapping runs on keyframes only).", ""]
+    lines += _speed_table(seqs)
+    lines += ["", "## Plots", ""]
+    for s in seqs:
+        p = s.get("plots") or {}
+        if p.get("trajectory"):
+            lines.append(f"![{s['sequence']} trajectory]({p['trajectory']})")
+        if p.get("decisions"):
+            lines.append(f"![{s['sequence']} decisions]({p['decisions']})")
+        if p:
+            lines.append("")
+    lines += ["Trajectory plots: top view (world x-y), each estimate after the same alignment as its ATE. Decision "
+              "timelines: per object, grey = used as static, red = excluded, tick = judged dynamic in that frame, "
+              "blue = moving according to the ground truth; above, P(dynamic) per object against theta.", ""]
+    return "\n".join(lines)

@@ -1,0 +1,114 @@
+"""What `gassidy bench` runs: the sequences of each suite and the settings of --quick and
+of the full run.
+
+Synthetic variants are generated, so they are always present. TUM and BONN sequences are
+used when their folder is found under the data root (``--data-root``, ``$GASSIDY_DATA`` or
+``./data``, as `gassidy run` looks them up) and skipped with the reason otherwise. The
+real sequences are the paper's Tables I (TUM) and II (BONN).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gassidy_core.errors import DatasetError
+
+__all__ = ["SUITES", "SUITE_NAMES", "Settings", "QUICK", "FULL", "Selection", "select", "slug"]
+
+SUITES: dict[str, tuple[str, ...]] = {
+    "synthetic": ("synthetic/walking", "synthetic/moved_box", "synthetic/static"),
+    "tum": ("tum/walk_xyz", "tum/walk_half", "tum/walk_static", "tum/sit_half"),
+    "bonn": ("bonn/balloon", "bonn/balloon2", "bonn/ps_track", "bonn/ps_track2", "bonn/mv_box2"),
+}
+SUITE_NAMES = (*SUITES, "all")
+# The full synthetic suite also runs the crowd (three people close to the camera).
+_FULL_EXTRA = {"synthetic": ("synthetic/crowd",)}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Frames per sequence (None: all) and the --set overrides every run of a bench gets."""
+
+    name: str
+    frames: int | None
+    overrides: tuple[str, ...]
+
+
+# The README's main job: 160x120 processing, tracking at that size, a keyframe at least
+# every 5 frames. 30 frames x 3 variants x (Gassidy + baseline) fits the 10-minute budget
+# of --quick on 2 idle cores: about a minute per run at the 0.5-0.6 frames/s that
+# benchmarks/slam.py measured at these settings.
+QUICK = Settings("quick", 30, ("data.width=160", "data.height=120", "tracking.resolution_scale=1.0",
+                               "keyframes.max_gap=5"))
+# Full: 320x240 processing (tracking at half of it, the config default), longer sequences
+# for the synthetic scenes and every frame of a real one.
+FULL_SYNTHETIC_FRAMES = 120
+FULL = Settings("full", None, ("data.width=320", "data.height=240", "keyframes.max_gap=5"))
+
+
+def frames_for(settings: Settings, sequence: str) -> int | None:
+    """A synthetic scene needs a length (its motion is laid out over it); real ones default
+    to every frame in the full run."""
+    if settings.frames is not None:
+        return settings.frames
+    return FULL_SYNTHETIC_FRAMES if sequence.startswith("synthetic/") else None
+
+
+@dataclass
+class Selection:
+    present: list[str]
+    skipped: list[tuple[str, str]]   # (sequence, why)
+
+
+def slug(name: str) -> str:
+    """A file-name-safe form of a sequence name (synthetic/walking -> synthetic_walking)."""
+    keep = [c if c.isalnum() or c in "-_.=," else "_" for c in name.strip("/")]
+    return "".join(keep) or "sequence"
+
+
+def _short_reason(name: str, data_root: str | None) -> str | None:
+    """One line for a known sequence that is absent: where it was looked for, where to get it."""
+    from gassidy_core.data.registry import BONN_DOWNLOAD_URL, SEQUENCES, TUM_DOWNLOAD_URL, default_data_root
+
+    folder = SEQUENCES.get(name)
+    if folder is None:
+        return None
+    root = default_data_root(data_root)
+    prefix = name.split("/", 1)[0]
+    url = BONN_DOWNLOAD_URL if prefix == "bonn" else TUM_DOWNLOAD_URL
+    return (f"folder {folder} not found under the data root {root} (looked at {root / folder} and "
+            f"{root / prefix / folder}; set --data-root or $GASSIDY_DATA); download: {url}")
+
+
+def _candidates(suite: str, full: bool) -> list[str]:
+    if suite not in SUITE_NAMES:
+        raise DatasetError(f"unknown suite {suite!r}; choose one of {', '.join(SUITE_NAMES)}")
+    names = list(SUITES) if suite == "all" else [suite]
+    out: list[str] = []
+    for n in names:
+        out += SUITES[n]
+        if full:
+            out += _FULL_EXTRA.get(n, ())
+    return out
+
+
+def select(suite: str, data_root: str | None = None, *, full: bool = False,
+           only: list[str] | None = None) -> Selection:
+    """The suite's sequences, split into present and skipped (with the reason).
+
+    ``only``: run just these names (each must belong to the suite, or be any other short
+    name or folder the user asks for explicitly)."""
+    from gassidy_core.data.registry import resolve
+
+    names = list(only) if only else _candidates(suite, full)
+    sel = Selection([], [])
+    for name in names:
+        if name.startswith("synthetic/") or name == "synthetic":
+            sel.present.append(name)
+            continue
+        try:
+            resolve(name, data_root)
+        except DatasetError as exc:
+            sel.skipped.append((name, _short_reason(name, data_root) or str(exc)))
+            continue
+        sel.present.append(name)
+    return sel

@@ -1,0 +1,208 @@
+"""`gassidy bench`: report.md / report.json structure, numbers equal to the runs' own
+metrics.json and to an ATE recomputed by evo from the written files, the ground truth
+behind the plots against the rendered labels, suite selection with absent TUM / BONN
+folders, a failing run, and the paper's numbers against the paper's LaTeX."""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from app.bench.reference import ATE, MAP_QUALITY, reference_for
+from app.bench.runs import RunSpec
+from app.bench.suites import SUITES, select
+from app.bench.truth import run_truth
+from app.cli import main
+from gassidy_core.slam.outputs import read_decisions
+
+W, H, FRAMES = 64, 48, 5
+FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
+        f"data.width={W}", f"data.height={H}"]
+FAST_ARGS = [a for kv in FAST for a in ("--set", kv)]
+PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "gassidy.tex"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    """One tiny bench: synthetic/walking, Gassidy + baseline, 5 frames at 64x48."""
+    out = tmp_path_factory.mktemp("bench") / "report"
+    rc = main(["bench", "--sequence", "synthetic/walking", "--frames", str(FRAMES), *FAST_ARGS, "--out", str(out)])
+    report = json.loads((out / "report.json").read_text())
+    return rc, out, report
+
+
+def evo_ate_cm(gt_file: Path, est_file: Path) -> tuple[float, float, int]:
+    """Independent reference: evo's reader, association, SE(3) alignment and APE."""
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    gt = file_interface.read_tum_trajectory_file(str(gt_file))
+    est = file_interface.read_tum_trajectory_file(str(est_file))
+    gt, est = sync.associate_trajectories(gt, est, max_diff=0.02)
+    est.align(gt, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((gt, est))
+    s = ape.get_all_statistics()
+    return s["rmse"] * 100, s["std"] * 100, est.num_poses
+
+
+def test_report_holds_tables_machine_commit_config_and_plots(bench):
+    rc, out, r = bench
+    assert rc == 0
+    assert r["schema"] == "gassidy-bench/1"
+    assert r["command"].startswith("gassidy bench --suite synthetic --sequence synthetic/walking --frames 5")
+    for key in ("cpu", "usable_cores", "torch", "render_backend"):
+        assert r["machine"][key], key
+    assert r["machine"]["render_backend"] in ("cpu", "reference", "gsplat")
+    assert r["git"]["commit"] is None or re.fullmatch(r"[0-9a-f]{40}", r["git"]["commit"])
+    assert isinstance(r["git"]["dirty"], (bool, type(None)))
+    assert r["settings"]["overrides"][-len(FAST):] == FAST   # the user's --set come after the suite's
+    [seq] = r["sequences"]
+    assert seq["sequence"] == "synthetic/walking" and seq["reference"] == {"ate": {}, "map": {}}
+    assert set(seq["runs"]) == {"gassidy", "baseline"}
+    for mode, run in seq["runs"].items():
+        assert run["ok"] and run["error"] is None and run["frames"] == FRAMES
+        assert run["config"]["slam"]["dynamic"] is (mode == "gassidy")
+        assert run["config"]["data"]["width"] == W
+        assert ("--baseline" in run["command"]) is (mode == "baseline")
+        assert (out / run["out_dir"] / "trajectory.txt").is_file()
+    md = (out / "report.md").read_text()
+    for heading in ("## Tracking", "## Map quality", "## Dynamic-object decisions", "## Speed", "## Plots"):
+        assert heading in md
+    assert r["command"] in md and (r["git"]["commit"] or "unknown") in md and r["machine"]["cpu"] in md
+    for run in seq["runs"].values():
+        assert run["command"] in md
+    # the plots exist, are PNGs and are linked from the report
+    assert set(seq["plots"]) == {"trajectory", "decisions"}
+    for rel in seq["plots"].values():
+        assert (out / rel).read_bytes()[:8] == PNG_MAGIC
+        assert f"]({rel})" in md
+
+
+def test_report_numbers_equal_each_runs_metrics_json(bench):
+    _, out, r = bench
+    [seq] = r["sequences"]
+    md = (out / "report.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| `synthetic/walking` | 5 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    for mode, (rmse_col, std_col) in (("gassidy", (2, 3)), ("baseline", (4, 5))):
+        run = seq["runs"][mode]
+        m = json.loads((out / run["out_dir"] / "metrics.json").read_text())["metrics"]
+        assert run["trajectory"] == m["trajectory"]
+        assert run["speed"] == m["speed"]
+        assert run["images"] == {k: v for k, v in m["images"].items() if k != "per_frame"}
+        if m["decisions"] is None:
+            assert run["decisions"] is None
+        else:
+            assert run["decisions"] == {k: v for k, v in m["decisions"].items() if k != "per_frame"}
+        assert cells[rmse_col] == f"{m['trajectory']['ate_rmse_cm']:.2f}"
+        assert cells[std_col] == f"{m['trajectory']['ate_std_cm']:.2f}"
+        assert f"| {m['speed']['fps']:.3f} |" in md
+
+
+def test_report_ate_equals_evo_on_the_written_files(bench):
+    _, out, r = bench
+    [seq] = r["sequences"]
+    gt_file = out / "runs" / "synthetic_walking" / "groundtruth.txt"
+    for run in seq["runs"].values():
+        rmse, std, pairs = evo_ate_cm(gt_file, out / run["out_dir"] / "trajectory.txt")
+        assert pairs == run["trajectory"]["pairs"] == FRAMES
+        assert rmse == pytest.approx(run["trajectory"]["ate_rmse_cm"], abs=1e-4)
+        assert std == pytest.approx(run["trajectory"]["ate_std_cm"], abs=1e-4)
+
+
+def test_timeline_ground_truth_equals_the_rendered_labels(bench):
+    """The moving ids the timeline draws (from the analytic motion, no rendering) against
+    the labels the synthetic frames carry (rendered), restricted to ids in view."""
+    from gassidy_core.config import load_config
+    from gassidy_core.slam.pipeline import dataset_from_config
+
+    _, out, r = bench
+    run_dir = out / r["sequences"][0]["runs"]["gassidy"]["out_dir"]
+    decisions = read_decisions(run_dir / "decisions.jsonl").records
+    truth = run_truth(RunSpec("synthetic/walking", str(run_dir)), decisions)
+    ds = dataset_from_config("synthetic/walking", load_config(run_dir / "config.yaml"))
+    assert len(ds) == FRAMES and set(truth.moving) == set(range(FRAMES))
+    for i in range(FRAMES):
+        lab = ds.label(i)
+        assert truth.moving[i] == set(lab["moving"]) & set(lab["present"])
+    # and they agree with the run's own decision counts: every moving id in view is a TP or FN
+    dec = r["sequences"][0]["runs"]["gassidy"]["decisions"]
+    assert dec["true_positives"] + dec["false_negatives"] == sum(len(v) for v in truth.moving.values())
+
+
+def test_absent_real_sequences_are_skipped_with_a_line_each(tmp_path, capsys):
+    root = tmp_path / "data"
+    (root / "tum" / "rgbd_dataset_freiburg3_walking_xyz").mkdir(parents=True)  # present, sorted by dataset
+    sel = select("all", str(root))
+    assert sel.present[:3] == list(SUITES["synthetic"]) and "tum/walk_xyz" in sel.present
+    skipped = dict(sel.skipped)
+    assert set(skipped) == set(SUITES["tum"] + SUITES["bonn"]) - {"tum/walk_xyz"}
+    assert "rgbd_bonn_balloon2" in skipped["bonn/balloon2"] and str(root) in skipped["bonn/balloon2"]
+    assert "bonn" in skipped["bonn/balloon2"].split("download:")[1]
+
+    out = tmp_path / "b"
+    assert main(["bench", "--suite", "bonn", "--data-root", str(root), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    for name in SUITES["bonn"]:
+        assert f"skipping {name}: folder rgbd_bonn_" in err
+    r = json.loads((out / "report.json").read_text())
+    assert r["sequences"] == [] and [s["sequence"] for s in r["skipped"]] == list(SUITES["bonn"])
+    assert "## Skipped" in (out / "report.md").read_text()
+
+
+def test_a_failing_run_is_reported_with_its_message_and_exit_1(tmp_path):
+    """A TUM folder that exists but holds nothing: both runs fail, the report says why."""
+    root = tmp_path / "data"
+    (root / "rgbd_dataset_freiburg3_walking_xyz").mkdir(parents=True)
+    out = tmp_path / "b"
+    rc = main(["bench", "--sequence", "tum/walk_xyz", "--data-root", str(root), "--frames", "3", *FAST_ARGS,
+               "--no-plots", "--runs-dir", str(tmp_path / "elsewhere"), "--out", str(out)])
+    assert rc == 1
+    r = json.loads((out / "report.json").read_text())
+    [seq] = r["sequences"]
+    assert seq["reference"]["ate"]["gassidy"]["ate_rmse_cm"] == 3.5
+    for mode, run in seq["runs"].items():
+        assert (out / run["out_dir"]).resolve() == (tmp_path / "elsewhere" / "tum_walk_xyz" / mode).resolve()
+        assert not run["ok"] and run["returncode"] == 2
+        assert "rgb.txt" in run["error"] or "associations.txt" in run["error"]
+    md = (out / "report.md").read_text()
+    assert "## Failed runs" in md and "| `tum/walk_xyz` |" in md and "| 3.5 / 1.6 |" in md
+
+
+def test_bad_override_is_refused_before_any_run(tmp_path, capsys):
+    assert main(["bench", "--set", "dynamics.theta=2", "--out", str(tmp_path / "b")]) == 2
+    assert "dynamics.theta" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.skipif(not PAPER.is_file(), reason=f"the paper's LaTeX is not at {PAPER} (../shared is absent)")
+def test_published_numbers_match_the_papers_tables():
+    """The Gassidy and GS-SLAM rows of Tables I-III, read from the LaTeX source."""
+    tex = PAPER.read_text()
+
+    def numbers(row_start: str, after: str) -> list[float]:
+        chunk = tex[tex.index(after):]
+        row = chunk[chunk.index(row_start):]
+        row = row[:row.index("\\\\")]
+        return [float(x) for x in re.findall(r"(?<![\w.])(\d+\.\d+)", row)]
+
+    tum, bonn = SUITES["tum"], SUITES["bonn"]
+    for method, start in (("gassidy", "\\textbf{GassiDy (Ours)}"), ("gs_slam", "{GS-SLAM}")):
+        t1 = numbers(start, "label{table: TUM-rgbd}")
+        assert [x for s in tum for x in (ATE[method][s].ate_rmse_cm, ATE[method][s].ate_std_cm)] == t1[:8]
+        t2 = numbers(start, "label{table: BONN Dynamic RGB-D}")
+        assert [x for s in bonn for x in (ATE[method][s].ate_rmse_cm, ATE[method][s].ate_std_cm)] == t2[:10]
+    t3 = tex[tex.index("label{table:bonn-results-vertical}"):]
+    for metric, scale in (("psnr_db", 1.0), ("ssim", 100.0), ("lpips", 100.0)):
+        block = t3[t3.index("textbf{" + {"psnr_db": "PSNR", "ssim": "SSIM", "lpips": "LPIPS"}[metric] + "}"):]
+        for s, name in zip(bonn, ("balloon}", "balloon2}", "ps\\_track}", "ps\\_track2}", "mv\\_box2}")):
+            row = block[block.index("\\textit{" + name):]
+            row = row[:row.index("\\\\")]
+            vals = [float(x) for x in re.findall(r"(?<![\w.])(\d+\.\d+)", row)]
+            assert round(getattr(MAP_QUALITY["gs_slam"][s], metric) * scale, 1) == vals[0]
+            assert round(getattr(MAP_QUALITY["gassidy"][s], metric) * scale, 1) == vals[-1]
+    assert reference_for("bonn/person_tracking") == reference_for("bonn/ps_track")
