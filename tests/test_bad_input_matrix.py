@@ -509,7 +509,7 @@ def _sigint_not_ignored():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["SIGINT", "SIGTERM", "SIGKILL"])
 def test_a_killed_run_leaves_readable_line_complete_outputs(sig, tmp_path):
     out = tmp_path / "out"
     # 40 frames: far more than are done when the signal arrives
@@ -534,8 +534,8 @@ def test_a_killed_run_leaves_readable_line_complete_outputs(sig, tmp_path):
     # the two can leave the last decision without its pose; never a pose without its decision
     assert n - 1 <= len(rows) <= n
     assert [r[0] for r in rows] == pytest.approx([d["timestamp"] for d in decisions[:len(rows)]], abs=1e-6)
-    if sig == signal.SIGINT:
-        assert proc.returncode == 130, stderr
+    if sig in (signal.SIGINT, signal.SIGTERM):        # both end cleanly after the current frame
+        assert proc.returncode == (130 if sig == signal.SIGINT else 143), stderr
         assert "Traceback" not in stderr and stdout.startswith("interrupted: ")
         payload = json.loads((out / "metrics.json").read_text())
         assert payload["interrupted"] is True and payload["error"] is None and payload["n_frames"] == n

@@ -4,14 +4,20 @@
     gassidy run --path data/rgbd_dataset_freiburg3_walking_xyz --masks masks/ --out runs/wxyz
     gassidy run --dataset tum/walk_xyz --baseline --set tracking.coarse_iters=20 --out runs/base
 
-Exit codes: 0 done, 2 bad input (printed by app/cli.py as one line), 130 interrupted.
+Exit codes: 0 done, 2 bad input (printed by app/cli.py as one line), 130 interrupted
+(Ctrl-C), 143 terminated (SIGTERM, as cluster schedulers stop jobs). Both signals end the
+run cleanly after the current frame: map.ply and metrics.json are written.
 """
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
+from contextlib import contextmanager
 
 from app.commands.config_args import add_config_args, config_from_args
+from app.commands.source_args import add_shortcut_args, add_source_args, resolved_config_args
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -26,23 +32,9 @@ def register(subparsers) -> argparse.ArgumentParser:
             "bonn.yaml or synthetic.yaml."
         ),
     )
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--dataset", metavar="NAME",
-                     help="short name: synthetic/walking (also moved_box, static, crowd), tum/walk_xyz, bonn/balloon, ...")
-    src.add_argument("--path", metavar="DIR", help="a sequence folder in TUM / BONN layout (e.g. from `gassidy synth`)")
-    seg = p.add_mutually_exclusive_group()
-    seg.add_argument("--masks", metavar="DIR",
-                     help="precomputed mask folder (default: DIR/masks when the sequence folder has one)")
-    seg.add_argument("--seg-model", metavar="FILE",
-                     help="segmentation model: *.tflite (LiteRT), *.pt / *.onnx (ultralytics), or ground_truth")
+    add_source_args(p, required=True)
     add_config_args(p)
-    p.add_argument("--baseline", action="store_true",
-                   help="the static GS-SLAM-style baseline: same code, no masks, no lifecycle, no pruning "
-                        "(= --set slam.dynamic=false)")
-    p.add_argument("--frames", type=int, metavar="N", default=None, help="process at most N frames (data.max_frames)")
-    p.add_argument("--stride", type=int, metavar="K", default=None, help="use every K-th frame (data.stride)")
-    p.add_argument("--data-root", metavar="DIR", default=None,
-                   help="where short names are looked up (default: $GASSIDY_DATA or ./data)")
+    add_shortcut_args(p)
     p.add_argument("--out", required=True, metavar="OUT", help="output folder (created)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -51,18 +43,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def _resolved_args(args: argparse.Namespace) -> argparse.Namespace:
     """The config arguments with the dataset's default config and the shortcut flags as
-    overrides; the shortcuts win over --set because they are the more specific request."""
-    from gassidy_core.slam.pipeline import default_config_name
-
-    overrides = list(args.overrides)
-    if args.frames is not None:
-        overrides.append(f"data.max_frames={args.frames}")
-    if args.stride is not None:
-        overrides.append(f"data.stride={args.stride}")
-    if args.baseline:
-        overrides.append("slam.dynamic=false")
-    config = args.config or default_config_name(args.path or args.dataset)
-    return argparse.Namespace(config=config, overrides=overrides)
+    overrides (app/commands/source_args.py)."""
+    return resolved_config_args(args)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -75,12 +57,35 @@ def run(args: argparse.Namespace) -> int:
         print(f"gassidy run: note: no masks for {dataset.name} (no --masks, --seg-model or masks/ folder); "
               "every frame is processed with no objects", file=sys.stderr)
     try:
-        summary = run_sequence(dataset, segmenter, cfg, args.out, progress=not args.quiet)
+        with _sigterm_as_interrupt() as terminated:
+            summary = run_sequence(dataset, segmenter, cfg, args.out, progress=not args.quiet)
     finally:
         if segmenter is not None:
             segmenter.close()
     _print_summary(summary)
-    return 130 if summary.interrupted else 0
+    if summary.interrupted:
+        return 143 if terminated else 130
+    return 0
+
+
+@contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM ends the run like Ctrl-C (the pipeline's KeyboardInterrupt path closes the
+    outputs); yields a list that is non-empty once SIGTERM arrived."""
+    terminated: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield terminated  # signal handlers can only be installed from the main thread
+        return
+
+    def handler(signum, _frame):
+        terminated.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield terminated
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _fmt(value: float | None) -> str:
