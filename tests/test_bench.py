@@ -9,6 +9,7 @@ import re
 from pathlib import Path
 
 import pytest
+from evo_reference import evo_ate_cm
 
 from app.bench.reference import ATE, MAP_QUALITY, reference_for
 from app.bench.runs import RunSpec
@@ -32,21 +33,6 @@ def bench(tmp_path_factory):
     rc = main(["bench", "--sequence", "synthetic/walking", "--frames", str(FRAMES), *FAST_ARGS, "--out", str(out)])
     report = json.loads((out / "report.json").read_text())
     return rc, out, report
-
-
-def evo_ate_cm(gt_file: Path, est_file: Path) -> tuple[float, float, int]:
-    """Independent reference: evo's reader, association, SE(3) alignment and APE."""
-    from evo.core import metrics, sync
-    from evo.tools import file_interface
-
-    gt = file_interface.read_tum_trajectory_file(str(gt_file))
-    est = file_interface.read_tum_trajectory_file(str(est_file))
-    gt, est = sync.associate_trajectories(gt, est, max_diff=0.02)
-    est.align(gt, correct_scale=False)
-    ape = metrics.APE(metrics.PoseRelation.translation_part)
-    ape.process_data((gt, est))
-    s = ape.get_all_statistics()
-    return s["rmse"] * 100, s["std"] * 100, est.num_poses
 
 
 def test_report_holds_tables_machine_commit_config_and_plots(bench):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from evo_reference import evo_ate_cm
 from scipy.spatial.transform import Rotation
 
 from app.cli import main
@@ -26,8 +27,19 @@ from gassidy_core.gaussians import GaussianMap
 from gassidy_core.ply import load_ply
 from gassidy_core.segmentation import GroundTruthSegmenter
 from gassidy_core.slam import pipeline
-from gassidy_core.slam.events import EventBus, FrameProcessed, ObjectDecision, RunFinished, RunStarted
-from gassidy_core.slam.outputs import DECISION_KEYS, OBJECT_KEYS, read_decisions, read_trajectory_lines
+from gassidy_core.slam.events import (
+    EventBus,
+    FrameProcessed,
+    ObjectDecision,
+    RunFinished,
+    RunStarted,
+)
+from gassidy_core.slam.outputs import (
+    DECISION_KEYS,
+    OBJECT_KEYS,
+    read_decisions,
+    read_trajectory_lines,
+)
 from gassidy_core.slam.pipeline import run_sequence
 
 W, H = 64, 48
@@ -46,21 +58,6 @@ def write_tum(path: Path, stamps, poses) -> Path:
         lines.append(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*T[:3, 3], *q)))
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-def evo_ate_cm(gt_file: Path, est_file: Path) -> tuple[float, float, int]:
-    """Independent reference: evo's reader, association, SE(3) alignment and APE."""
-    from evo.core import metrics, sync
-    from evo.tools import file_interface
-
-    gt = file_interface.read_tum_trajectory_file(str(gt_file))
-    est = file_interface.read_tum_trajectory_file(str(est_file))
-    gt, est = sync.associate_trajectories(gt, est, max_diff=0.02)
-    est.align(gt, correct_scale=False)
-    ape = metrics.APE(metrics.PoseRelation.translation_part)
-    ape.process_data((gt, est))
-    s = ape.get_all_statistics()
-    return s["rmse"] * 100, s["std"] * 100, est.num_poses
 
 
 def brute_force_precision_recall(decisions, labels: dict[str, dict]):

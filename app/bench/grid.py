@@ -11,7 +11,6 @@ the config loader, which also validates them: a bad value fails that point only)
 from __future__ import annotations
 
 import itertools
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -142,11 +141,6 @@ def render_sweep_markdown(doc: Mapping[str, Any]) -> str:
 
 
 def write_sweep(doc: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    js, md = out / "sweep.json", out / "sweep.md"
-    tmp = js.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
-    tmp.replace(js)
-    md.write_text(render_sweep_markdown(doc))
-    return md, js
+    from app.bench.report import write_json_and_markdown
+
+    return write_json_and_markdown(doc, out_dir, "sweep", render_sweep_markdown)

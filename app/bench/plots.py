@@ -18,6 +18,16 @@ __all__ = ["trajectory_top_view", "decision_timeline"]
 _COLORS = {"gassidy": "tab:blue", "baseline": "tab:orange"}
 
 
+def _save(fig, path: str | Path) -> Path:
+    """Lay out, write and close ``fig``; returns the path."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    _pyplot().close(fig)
+    return path
+
+
 def _pyplot():
     import matplotlib
 
@@ -63,12 +73,7 @@ def trajectory_top_view(path: str | Path, gt, estimates: Mapping[str, object], t
     ax.grid(alpha=0.3)
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def decision_timeline(path: str | Path, decisions: Sequence[dict], title: str,
@@ -129,9 +134,4 @@ def decision_timeline(path: str | Path, decisions: Sequence[dict], title: str,
         handles.append(plt.Rectangle((0, 0), 1, 1, color="tab:blue"))
         labels.append("moving (ground truth)")
     ax_t.legend(handles, labels, fontsize=7, ncol=len(labels), loc="upper center", bbox_to_anchor=(0.5, -0.35))
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from app.bench.runs import RunResult
 
@@ -83,15 +83,21 @@ def build_report(*, command: str, suite: str, settings: Mapping[str, Any], machi
     }
 
 
-def write_report(report: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
+def write_json_and_markdown(doc: Mapping[str, Any], out_dir: str | Path, stem: str,
+                            render: Callable[[Mapping[str, Any]], str]) -> tuple[Path, Path]:
+    """OUT/<stem>.json (strict JSON, replaced atomically) and OUT/<stem>.md (``render(doc)``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    js, md = out / "report.json", out / "report.md"
+    js, md = out / f"{stem}.json", out / f"{stem}.md"
     tmp = js.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+    tmp.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
     tmp.replace(js)
-    md.write_text(render_markdown(report))
+    md.write_text(render(doc))
     return md, js
+
+
+def write_report(report: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
+    return write_json_and_markdown(report, out_dir, "report", render_markdown)
 
 
 # ----------------------------------------------------------------------------- markdown

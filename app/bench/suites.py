@@ -67,7 +67,12 @@ def slug(name: str) -> str:
 
 def _short_reason(name: str, data_root: str | None) -> str | None:
     """One line for a known sequence that is absent: where it was looked for, where to get it."""
-    from gassidy_core.data.registry import BONN_DOWNLOAD_URL, SEQUENCES, TUM_DOWNLOAD_URL, default_data_root
+    from gassidy_core.data.registry import (
+        BONN_DOWNLOAD_URL,
+        SEQUENCES,
+        TUM_DOWNLOAD_URL,
+        default_data_root,
+    )
 
     folder = SEQUENCES.get(name)
     if folder is None:
