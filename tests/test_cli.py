@@ -66,6 +66,6 @@ def test_render_demo_reference_backend_via_set(tmp_path):
     assert json.loads((out / "render_demo.json").read_text())["same_pose"]["backend"] == "reference"
 
 
-def test_viewer_stub_says_it_is_not_built():
-    res = subprocess.run([sys.executable, "-m", "app.viewer"], capture_output=True, text=True)
-    assert res.returncode == 2 and "not built yet" in res.stderr
+def test_viewer_entry_point_answers_help():
+    res = subprocess.run([sys.executable, "-m", "app.viewer", "--help"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "gassidy-viewer" in res.stdout and "--port" in res.stdout

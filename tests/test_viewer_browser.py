@@ -1,0 +1,110 @@
+"""The viewer in a real browser: headless Debian Chromium driven by Playwright (no browser
+download). A tiny synthetic run (64x48, 10 frames) starts paused; the test steps it from
+the page, checks that the θ control, the decisions table and the loss-flow plot exist,
+sets θ through the page and finds it in decisions.jsonl, gets a refusal for an
+out-of-range λ, and closes one of two tabs while the run goes on to its end."""
+from __future__ import annotations
+
+import re
+import time
+
+import pytest
+
+from app.viewer.headless import missing_reason
+
+_MISSING = missing_reason()
+pytestmark = pytest.mark.skipif(_MISSING is not None, reason=f"browser test skipped: {_MISSING}")
+
+W, H = 64, 48
+FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
+        f"data.width={W}", f"data.height={H}"]
+N_FRAMES = 10
+TIMEOUT_MS = 120_000
+
+
+def wait_for(predicate, timeout_s: float = 120.0, what: str = "condition"):
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+def input_next_to(page, label: str):
+    """The number box of the viser input labelled ``label`` (a slider's companion box)."""
+    uuid = page.locator("label", has_text=label).first.get_attribute("for")
+    return page.locator(f'[id="{uuid}"]').locator("xpath=following-sibling::div//input").first \
+        if page.locator(f'[id="{uuid}"]').evaluate("e => e.tagName") != "INPUT" else page.locator(f'[id="{uuid}"]')
+
+
+def test_viewer_in_headless_chromium(tmp_path):
+    from app.viewer.cli import build_parser, build_viewer
+    from app.viewer.headless import chromium
+    from gassidy_core.slam.outputs import read_decisions
+
+    out = tmp_path / "run"
+    argv = ["--frames", str(N_FRAMES), "--out", str(out), "--port", "0", "--paused"]
+    for kv in FAST:
+        argv += ["--set", kv]
+    viewer = build_viewer(build_parser().parse_args(argv))
+    viewer.start()
+    url = f"http://127.0.0.1:{viewer.port}"
+    try:
+        with chromium() as browser:
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            other = browser.new_page(viewport={"width": 800, "height": 600})
+            page.goto(url)
+            other.goto(url)
+            wait_for(lambda: len(viewer.server.get_clients()) == 2, 60, "two connected clients")
+            page.get_by_text("paused", exact=True).wait_for(timeout=TIMEOUT_MS)
+
+            # Two frames through the page's Step button.
+            step = page.get_by_role("button", name="Step one frame")
+            step.click()
+            page.get_by_text(re.compile(r"frame 1 / 10")).wait_for(timeout=TIMEOUT_MS)
+            step.click()
+            page.get_by_text(re.compile(r"frame 2 / 10")).wait_for(timeout=TIMEOUT_MS)
+
+            # The θ control, the decisions table and the loss-flow plot are on the page.
+            assert page.locator("label", has_text="θ (dynamic threshold)").count() == 1
+            page.get_by_text("P(dyn)").wait_for(timeout=TIMEOUT_MS)
+            assert page.locator("table").filter(has_text="person").count() >= 1
+            assert page.locator(".uplot canvas").count() >= 1
+            n_series = page.evaluate(
+                "() => Object.values(window.__viserTestpoints?.uplots ?? {}).map(p => p.chart.series.length)")
+            assert n_series and max(n_series) >= 2, n_series   # x + background (+ objects)
+
+            # θ through the page: applies from the next frame.
+            theta_box = input_next_to(page, "θ (dynamic threshold)")
+            theta_box.fill("0.95")
+            theta_box.press("Enter")
+            wait_for(lambda: viewer.session.current_config().dynamics.theta == 0.95, 30, "θ = 0.95 on the server")
+
+            # An out-of-range value is refused, visibly, and not applied.
+            lo_box = input_next_to(page, "λ_lo")
+            lo_box.fill("0.99")
+            lo_box.press("Enter")
+            page.get_by_text(re.compile("refused.*lambda_lo")).first.wait_for(timeout=TIMEOUT_MS)
+            assert viewer.session.current_config().loss.lambda_lo == 0.88
+
+            page.get_by_role("button", name="Resume").click()
+            page.get_by_text(re.compile(r"frame [4-9] / 10")).first.wait_for(timeout=TIMEOUT_MS)
+            other.close()                                        # a tab closed mid-run
+            page.get_by_text("finished", exact=True).wait_for(timeout=TIMEOUT_MS)
+            assert not viewer.session.running and viewer.session.error is None
+            time.sleep(1.0)  # let the last map upload and images reach the page
+            page.screenshot(path=str(tmp_path / "viewer.png"))
+    finally:
+        viewer.close()
+
+    assert (tmp_path / "viewer.png").stat().st_size > 10_000
+    records = read_decisions(out / "decisions.jsonl").records
+    assert [r["frame"] for r in records] == list(range(N_FRAMES))   # the run went to its end
+    changed = [r for r in records if any(p.startswith("dynamics.theta=") for p in r["params_changed"])]
+    assert len(changed) == 1 and changed[0]["params_changed"] == ["dynamics.theta=0.95"]
+    k = changed[0]["frame"]
+    assert k >= 2                                                 # frames 0 and 1 ran before the change
+    assert all(r["theta"] == 0.999 for r in records[:k]) and all(r["theta"] == 0.95 for r in records[k:])
+    assert all(r["params_changed"] == [] for r in records if r["frame"] != k)
