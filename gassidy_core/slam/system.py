@@ -31,7 +31,7 @@ from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify
 from gassidy_core.slam.events import EventBus, FrameImages, FrameProcessed, KeyframeAdded, MapSnapshot, ObjectDecision
-from gassidy_core.slam.keyframes import KeyframeSelector
+from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda
 from gassidy_core.slam.mapping import Keyframe, Mapper
 from gassidy_core.slam.tracking import Tracker, make_tracking_frame
@@ -214,16 +214,24 @@ class SlamSystem:
         flows = None
         excluded: set[int] = set()
         iters = (0, 0)
-        first = not self.poses_c2w
-
+        # The map is seeded from the first frame with valid depth; until then there is
+        # nothing to track against and the pose stays where it is (identity at the start).
+        no_map = not len(self.gaussians)
+        first = no_map and bool((depth > 0).any())
+        last_render = None
+        if no_map:
+            T = se3_inverse(torch.as_tensor(self.poses_c2w[-1])) if self.poses_c2w else torch.eye(4, dtype=torch.float64)
         if first:
-            T = torch.eye(4, dtype=torch.float64)
+            if self.poses_c2w:
+                log.warning("frame %d (%s): the first frame with valid depth; the map starts here",
+                            frame.index, frame.stem)
+                self.selector.reset()  # the seeding frame is the first keyframe
             kf = Keyframe(0, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam)
             t0 = time.perf_counter()
             stats = self.mapper.initialize(self.gaussians, kf)
             timing["mapping"] = (time.perf_counter() - t0) * 1e3
-            last_render = self.render_view(np.eye(4))
-        else:
+            last_render = self.render_view(se3_inverse(T).numpy())
+        elif not no_map:
             T_init = self._initial_pose()
             scale = cfg.tracking.resolution_scale
             excluded_before = self.lifecycle.excluded_ids() if dynamic else set()
@@ -261,7 +269,8 @@ class SlamSystem:
             else torch.zeros(0, dtype=torch.int64)
         valid_depth = depth[depth > 0]
         median_depth = float(np.median(valid_depth)) if valid_depth.size else 1.0
-        kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth)
+        kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth) if (first or not no_map) \
+            else KeyframeDecision(False, "none", float("nan"), float("nan"), 0.0)
         if kdec.is_keyframe and not first:
             t0 = time.perf_counter()
             self.n_keyframes += 1
