@@ -16,7 +16,7 @@ loss:                    # lambda_a = lambda_lo + (lambda_up - lambda_lo) * inva
 tracking:
   coarse_iters: 40       # >= 2; coarse-phase iterations K (background loss; yields the loss flows)
   fine_max_iters: 100    # >= 0; iteration cap of the fine phase
-  fine_tol: 1.0e-4       # > 0; fine phase stops when the pose update norm falls below this
+  fine_tol: 2.0e-4       # > 0; fine phase stops when the pose update norm falls below this
   lr_rotation: 0.005     # > 0; Adam, per iteration (measured: recovers 3 cm / 2 deg, tests/test_tracking.py)
   lr_translation: 0.005  # > 0
   fine_lr_decay: 0.97    # (0, 1]; fine-phase learning rates shrink by this factor per iteration
