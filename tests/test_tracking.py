@@ -116,36 +116,3 @@ def test_frame_without_valid_depth_tracks_on_colour_and_says_so():
     assert "no_valid_depth" in ev.flags and ev.lambda_a == 1.0
     assert np.isfinite(ev.pose_c2w).all()
 
-
-def test_probation_fit_on_the_object_crop_equals_the_fit_on_the_whole_frame(monkeypatch):
-    """The probation fit renders only the object's bounding box: its loss covers only the
-    object's pixels, so the result must equal the fit rendered on the whole frame."""
-    seq = generate_sequence("walking", n_frames=1, width=80, height=60, seed=0)
-    f = seq.frames[0]
-    cfg = load_config("synthetic", ["mapping.iters=15", "mapping.init_iters=5"])
-    ids = torch.zeros(60, 80, dtype=torch.int64)
-    for inst in f.extras["instances"]:
-        ids[torch.as_tensor(inst.mask)] = inst.id
-    person = next(i.id for i in f.extras["instances"] if i.class_name == "person")
-    assert bool((ids == person).any()) and not bool((ids == person).all())
-    kf = Keyframe(0, 0, torch.as_tensor(f.rgb, dtype=torch.float32) / 255, torch.as_tensor(f.depth_m), ids,
-                  se3_inverse(torch.as_tensor(f.gt_pose_c2w)).float(), 0.9)
-
-    def fitted(crop: bool) -> GaussianMap:
-        mapper = Mapper(cfg.mapping, cfg.loss, f.intrinsics, RenderSettings())
-        gmap = GaussianMap.empty()
-        mapper.initialize(gmap, Keyframe(0, 0, kf.rgb, kf.depth_m, ids, kf.T_w2c, 0.9, {person}))
-        if not crop:
-            monkeypatch.setattr(mapper, "_crop", lambda k, region: (k, f.intrinsics))
-        n_before = len(gmap)
-        assert mapper._seed_probation(gmap, kf, {person}) > 0
-        assert bool((gmap.object_ids[n_before:] == person).all())
-        return gmap
-
-    a, b = fitted(crop=True), fitted(crop=False)
-    assert len(a) == len(b)
-    for name in ("means", "log_scales", "colors", "opacity_logits"):
-        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=1e-4, atol=1e-5)
-    moved = (a.means[-10:] - Mapper(cfg.mapping, cfg.loss, f.intrinsics, RenderSettings()).seed_gaussians(
-        kf, max(1, cfg.mapping.downsample_first // 4), (ids == person) & (kf.depth_m > 0)).means[-10:]).abs().max()
-    assert moved > 0   # the fit did change the new Gaussians

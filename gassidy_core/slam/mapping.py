@@ -126,16 +126,13 @@ class Mapper:
     # ------------------------------------------------------------------ optimisation
 
     def _optimise(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
-                  rng: torch.Generator, only_id: int | None = None, intrinsics: Intrinsics | None = None,
-                  trainable: Tensor | None = None) -> float:
+                  rng: torch.Generator, only_id: int | None = None, trainable: Tensor | None = None) -> float:
         """Adam over the map on ``keyframes`` (the newest every other iteration).
 
         trainable: Tensor  # [N] bool: the only Gaussians that get updates (None = all)
         only_id            # fit only the pixels of this object (probation fit) instead of
                            # all pixels but the excluded objects'
-        intrinsics         # of the keyframes' images when they are crops (default: the frame's)
         """
-        intrinsics = intrinsics or self.intrinsics
         frozen = None if trainable is None else ~trainable
         if iters == 0 or len(gmap) == 0:
             return float("nan")
@@ -157,7 +154,7 @@ class Mapper:
             # region gets most updates, older views keep it consistent.
             kf = newest if (it % 2 == 0 or len(keyframes) == 1) else keyframes[
                 int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
-            out = render_map(gmap, kf.T_w2c, intrinsics, self.render_settings)
+            out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
             if only_id is not None:
                 ids, excl = (kf.id_image == only_id).to(torch.int64), {0}
             else:
@@ -183,8 +180,10 @@ class Mapper:
     def _seed_probation(self, gmap: GaussianMap, kf: Keyframe, excluded_now: set[int]) -> int:
         """Excluded objects, re-seeded from this keyframe's pixels and fitted to them alone.
 
-        The fit renders the whole map (so what lies behind the object still shows at its
-        edges) but only on the object's bounding box, and updates only the new Gaussians.
+        The fit renders the whole map on the whole frame (what lies behind the object still
+        shows at its edges) and updates only the new Gaussians. Rendering only the object's
+        bounding box was tried: the projection's guard band depends on the image size, so
+        the result differed enough to keep a stopped box excluded (tests/test_slam_e2e.py).
         """
         n_new = 0
         for oid in sorted(excluded_now):
@@ -198,22 +197,8 @@ class Mapper:
             trainable = torch.zeros(len(gmap), dtype=torch.bool)
             trainable[first_new:] = True
             rng = torch.Generator().manual_seed(self.seed * 104729 + kf.index * 31 + oid)
-            crop, crop_intrinsics = self._crop(kf, kf.id_image == oid)
-            self._optimise(gmap, [crop], self.cfg.iters, set(), rng, only_id=oid, intrinsics=crop_intrinsics,
-                           trainable=trainable)
+            self._optimise(gmap, [kf], self.cfg.iters, set(), rng, only_id=oid, trainable=trainable)
         return n_new
-
-    def _crop(self, kf: Keyframe, region: Tensor, margin_px: int = 4) -> tuple[Keyframe, Intrinsics]:
-        """``kf`` cut to the bounding box of ``region`` [H, W] bool (plus a margin), with the
-        intrinsics of the cut: the same camera, its principal point moved."""
-        rows = region.any(dim=1).nonzero().squeeze(1)
-        cols = region.any(dim=0).nonzero().squeeze(1)
-        k = self.intrinsics
-        y0, y1 = max(int(rows[0]) - margin_px, 0), min(int(rows[-1]) + margin_px + 1, k.height)
-        x0, x1 = max(int(cols[0]) - margin_px, 0), min(int(cols[-1]) + margin_px + 1, k.width)
-        crop = Keyframe(kf.index, kf.frame, kf.rgb[y0:y1, x0:x1].contiguous(), kf.depth_m[y0:y1, x0:x1].contiguous(),
-                        kf.id_image[y0:y1, x0:x1].contiguous(), kf.T_w2c, kf.lam, set(kf.excluded_ids))
-        return crop, Intrinsics(k.fx, k.fy, k.cx - x0, k.cy - y0, x1 - x0, y1 - y0)
 
     # ------------------------------------------------------------------ entry points
 
