@@ -296,8 +296,8 @@ class TrackingConfig(_Section):
         40, "coarse-phase iterations K (background loss only; loss flows need >= 2 samples)", range=(2, None)
     )
     fine_max_iters: int = _field(100, "iteration cap of the fine phase", range=(0, None))
-    # 2e-4 (a 0.2 mm / 0.01 deg step): on synthetic/walking at 320x240 the same ATE as 1e-4
-    # within 0.1 cm, with a quarter fewer fine iterations (README "Running SLAM").
+    # 2e-4 (a 0.2 mm / 0.01 deg step): on synthetic/walking at 320x240 the ATE of 1e-4 within
+    # 0.1 cm with the fine phase 543 -> 397 ms per frame (README "Running SLAM").
     fine_tol: float = _field(
         2e-4, "the fine phase stops when the pose update norm falls below this", **_POSITIVE
     )
