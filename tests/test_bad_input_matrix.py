@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from fast_settings import FAST_ARGS, H, W
 
 from app.cli import main
 from gassidy_core.config import load_config
@@ -39,12 +40,7 @@ from gassidy_core.slam import pipeline
 from gassidy_core.slam.outputs import read_decisions, read_trajectory_lines
 
 REPO = Path(__file__).resolve().parents[1]
-W, H = 64, 48
 N_SYNTH = 8
-# the FAST settings of tests/test_pipeline.py: seconds per run, not minutes
-FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
-        f"data.width={W}", f"data.height={H}"]
-FAST_ARGS = [a for kv in FAST for a in ("--set", kv)]
 
 
 # ----------------------------------------------------------------------------- helpers

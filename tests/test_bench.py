@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 from evo_reference import evo_ate_cm
+from fast_settings import FAST, FAST_ARGS, W
 
 from app.bench.reference import ATE, MAP_QUALITY, reference_for
 from app.bench.runs import RunSpec
@@ -18,10 +19,7 @@ from app.bench.truth import run_truth
 from app.cli import main
 from gassidy_core.slam.outputs import read_decisions
 
-W, H, FRAMES = 64, 48, 5
-FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
-        f"data.width={W}", f"data.height={H}"]
-FAST_ARGS = [a for kv in FAST for a in ("--set", kv)]
+FRAMES = 5
 PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "gassidy.tex"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

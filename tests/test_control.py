@@ -8,19 +8,22 @@ import time
 
 import numpy as np
 import pytest
+from fast_settings import FAST, H, W
 
 from gassidy_core.config import load_config
 from gassidy_core.data.synthetic.dataset import SyntheticDataset
 from gassidy_core.errors import ConfigError
 from gassidy_core.segmentation import GroundTruthSegmenter
 from gassidy_core.slam.control import RunControl, config_changes
-from gassidy_core.slam.events import EventBus, FrameProcessed, KeyframeAdded, MapSnapshot, RunStarted
+from gassidy_core.slam.events import (
+    EventBus,
+    FrameProcessed,
+    KeyframeAdded,
+    MapSnapshot,
+    RunStarted,
+)
 from gassidy_core.slam.outputs import read_decisions
 from gassidy_core.slam.pipeline import run_sequence
-
-W, H = 64, 48
-FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
-        f"data.width={W}", f"data.height={H}"]
 
 
 def fast_cfg(*extra: str):

@@ -15,6 +15,7 @@ import pytest
 import torch
 import yaml
 from evo_reference import evo_ate_cm
+from fast_settings import FAST, FAST_ARGS, H, W
 from scipy.spatial.transform import Rotation
 
 from app.cli import main
@@ -41,12 +42,6 @@ from gassidy_core.slam.outputs import (
     read_trajectory_lines,
 )
 from gassidy_core.slam.pipeline import run_sequence
-
-W, H = 64, 48
-FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
-        f"data.width={W}", f"data.height={H}"]
-FAST_ARGS = [a for kv in FAST for a in ("--set", kv)]
-
 
 # ----------------------------------------------------------------------------- helpers
 

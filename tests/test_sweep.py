@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
+from fast_settings import FAST_ARGS
 
 from app.bench import runs
 from app.bench.grid import check_keys, expand, parse_axis
@@ -15,10 +16,7 @@ from app.bench.runs import RunResult, RunSpec, execute, ray_unavailable_reason
 from app.cli import main
 from gassidy_core.errors import ConfigError
 
-W, H, FRAMES = 64, 48, 4
-FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
-        f"data.width={W}", f"data.height={H}"]
-FAST_ARGS = [a for kv in FAST for a in ("--set", kv)]
+FRAMES = 4
 # two points that run and one that fails config validation (theta must lie in (0, 1))
 GRID = ["--grid", "theta=0.5,0.9,1.5"]
 

@@ -9,15 +9,13 @@ import re
 import time
 
 import pytest
+from fast_settings import FAST
 
 from app.viewer.headless import missing_reason
 
 _MISSING = missing_reason()
 pytestmark = pytest.mark.skipif(_MISSING is not None, reason=f"browser test skipped: {_MISSING}")
 
-W, H = 64, 48
-FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
-        f"data.width={W}", f"data.height={H}"]
 N_FRAMES = 10
 TIMEOUT_MS = 120_000
 

@@ -17,14 +17,27 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from fast_settings import FAST, FAST_ARGS, H, W
 from scipy.spatial.transform import Rotation
 
 from app.viewer.cli import SYNTHETIC_SETS, build_parser, main, viewer_config
 from app.viewer.export import export_file, snapshot_to_map
 from app.viewer.history import EventInbox, RunHistory, align_ground_truth, decode_image
-from app.viewer.scene import HIGHLIGHT_RGB, Throttle, frustum_segments, map_display_arrays, polyline_segments
+from app.viewer.scene import (
+    HIGHLIGHT_RGB,
+    Throttle,
+    frustum_segments,
+    map_display_arrays,
+    polyline_segments,
+)
 from app.viewer.session import SlamSession
-from app.viewer.views import decision_rgb, decisions_markdown, loss_flow_plot, mask_overlay, status_markdown
+from app.viewer.views import (
+    decision_rgb,
+    decisions_markdown,
+    loss_flow_plot,
+    mask_overlay,
+    status_markdown,
+)
 from gassidy_core.config import load_config
 from gassidy_core.errors import ConfigError
 from gassidy_core.slam.events import (
@@ -39,10 +52,6 @@ from gassidy_core.slam.events import (
 )
 from gassidy_core.slam.outputs import read_decisions
 
-W, H = 64, 48
-FAST = ["tracking.coarse_iters=5", "tracking.fine_max_iters=5", "mapping.init_iters=10", "mapping.iters=5",
-        f"data.width={W}", f"data.height={H}"]
-FAST_ARGS = [a for kv in FAST for a in ("--set", kv)]
 REPO = Path(__file__).resolve().parents[1]
 
 
