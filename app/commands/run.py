@@ -5,8 +5,10 @@
     gassidy run --dataset tum/walk_xyz --baseline --set tracking.coarse_iters=20 --out runs/base
 
 Exit codes: 0 done, 2 bad input (printed by app/cli.py as one line), 130 interrupted
-(Ctrl-C), 143 terminated (SIGTERM, as cluster schedulers stop jobs). Both signals end the
-run cleanly after the current frame: map.ply and metrics.json are written.
+(Ctrl-C), 143 terminated (SIGTERM, as cluster schedulers stop jobs). Either signal ends
+the run cleanly after the current frame, so every output agrees on the frames done and
+map.ply and metrics.json are written; a second signal aborts at once (the line files
+still hold only whole lines).
 """
 from __future__ import annotations
 
@@ -48,6 +50,7 @@ def _resolved_args(args: argparse.Namespace) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gassidy_core.slam.control import RunControl
     from gassidy_core.slam.pipeline import dataset_from_config, default_segmenter, run_sequence
 
     cfg = config_from_args(_resolved_args(args))      # bad keys / values: before any output
@@ -56,36 +59,42 @@ def run(args: argparse.Namespace) -> int:
     if segmenter is None and cfg.slam.dynamic:
         print(f"gassidy run: note: no masks for {dataset.name} (no --masks, --seg-model or masks/ folder); "
               "every frame is processed with no objects", file=sys.stderr)
+    control = RunControl()
     try:
-        with _sigterm_as_interrupt() as terminated:
-            summary = run_sequence(dataset, segmenter, cfg, args.out, progress=not args.quiet)
+        with _stop_on_signals(control) as received:
+            summary = run_sequence(dataset, segmenter, cfg, args.out, progress=not args.quiet, control=control)
     finally:
         if segmenter is not None:
             segmenter.close()
     _print_summary(summary)
     if summary.interrupted:
-        return 143 if terminated else 130
+        return 143 if signal.SIGTERM in received else 130
     return 0
 
 
 @contextmanager
-def _sigterm_as_interrupt():
-    """SIGTERM ends the run like Ctrl-C (the pipeline's KeyboardInterrupt path closes the
-    outputs); yields a list that is non-empty once SIGTERM arrived."""
-    terminated: list[int] = []
+def _stop_on_signals(control):
+    """SIGINT / SIGTERM ask ``control`` to stop after the current frame (a second one
+    raises KeyboardInterrupt: abort now); yields the list of signals received."""
+    received: list[int] = []
     if threading.current_thread() is not threading.main_thread():
-        yield terminated  # signal handlers can only be installed from the main thread
+        yield received  # signal handlers can only be installed from the main thread
         return
 
     def handler(signum, _frame):
-        terminated.append(signum)
-        raise KeyboardInterrupt
+        received.append(signum)
+        if len(received) > 1:
+            raise KeyboardInterrupt
+        print(f"gassidy run: {signal.Signals(signum).name}: stopping after the current frame "
+              "(send it again to abort now)", file=sys.stderr, flush=True)
+        control.stop()
 
-    previous = signal.signal(signal.SIGTERM, handler)
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield terminated
+        yield received
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, h in previous.items():
+            signal.signal(sig, h)
 
 
 def _fmt(value: float | None) -> str:
