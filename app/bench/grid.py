@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from app.bench.report import fmt_number, write_json_and_markdown
 from gassidy_core.errors import ConfigError
 
 __all__ = ["ALIASES", "GridAxis", "parse_axis", "check_keys", "expand", "point_label", "point_row",
@@ -104,10 +105,6 @@ def point_row(sequence: str, point: Sequence[tuple[str, str]], result, base: Pat
     }
 
 
-def _f(v: Any, digits: int = 2) -> str:
-    return "—" if v is None else f"{float(v):.{digits}f}"
-
-
 def render_sweep_markdown(doc: Mapping[str, Any]) -> str:
     keys = [a["key"] for a in doc["grid"]]
     lines = ["# Gassidy parameter sweep", "", "Reproduce with:", "", "```", doc["command"], "```", "",
@@ -130,9 +127,9 @@ def render_sweep_markdown(doc: Mapping[str, Any]) -> str:
             if p["sequence"] != seq:
                 continue
             status = "ok" if p["ok"] else f"failed: {p['error']}"
-            lines.append("| " + " | ".join([*(str(p["point"].get(k, "")) for k in keys), _f(p["ate_rmse_cm"]),
-                                             _f(p["ate_std_cm"]), _f(p["precision"]), _f(p["recall"]),
-                                             _f(p["fps"], 3), status.replace("|", "\\|")]) + " |")
+            lines.append("| " + " | ".join([*(str(p["point"].get(k, "")) for k in keys), fmt_number(p["ate_rmse_cm"]),
+                                             fmt_number(p["ate_std_cm"]), fmt_number(p["precision"]), fmt_number(p["recall"]),
+                                             fmt_number(p["fps"], 3), status.replace("|", "\\|")]) + " |")
         lines.append("")
     lines += ["Each point is one `gassidy run` (its command in sweep.json, its outputs under `points/`); ATE in cm "
               "after SE(3) Umeyama alignment, precision / recall of the exclusions against ground-truth motion "
@@ -141,6 +138,4 @@ def render_sweep_markdown(doc: Mapping[str, Any]) -> str:
 
 
 def write_sweep(doc: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
-    from app.bench.report import write_json_and_markdown
-
     return write_json_and_markdown(doc, out_dir, "sweep", render_sweep_markdown)

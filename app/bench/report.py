@@ -103,8 +103,10 @@ def write_report(report: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, 
 # ----------------------------------------------------------------------------- markdown
 
 
-def _f(v: Any, digits: int = 2) -> str:
+def fmt_number(v: Any, digits: int = 2) -> str:
+    """A table cell: the number with ``digits`` decimals, or a dash for a missing one."""
     return "—" if v is None else f"{float(v):.{digits}f}"
+
 
 
 def _get(d: Mapping[str, Any] | None, *keys: str) -> Any:
@@ -131,8 +133,8 @@ def _tracking_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
     for s in seqs:
         g, b = s["runs"].get("gassidy"), s["runs"].get("baseline")
         rows.append([f"`{s['sequence']}`", str(_get(g, "frames") or "—"),
-                     _f(_get(g, "trajectory", "ate_rmse_cm")), _f(_get(g, "trajectory", "ate_std_cm")),
-                     _f(_get(b, "trajectory", "ate_rmse_cm")), _f(_get(b, "trajectory", "ate_std_cm")),
+                     fmt_number(_get(g, "trajectory", "ate_rmse_cm")), fmt_number(_get(g, "trajectory", "ate_std_cm")),
+                     fmt_number(_get(b, "trajectory", "ate_rmse_cm")), fmt_number(_get(b, "trajectory", "ate_std_cm")),
                      _ref_ate(s, "gassidy"), _ref_ate(s, "gs_slam")])
     return _table(["sequence", "frames", "Gassidy ATE RMSE", "Gassidy Std", "baseline ATE RMSE", "baseline Std",
                    "paper Gassidy RMSE / Std", "paper GS-SLAM RMSE / Std"], rows)
@@ -145,8 +147,8 @@ def _map_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
         ref_txt = "—" if ref is None else f"{ref['psnr_db']:.1f} / {ref['ssim']:.3f} / {ref['lpips']:.3f}"
         for mode in MODES:
             im = _get(s["runs"].get(mode), "images")
-            rows.append([f"`{s['sequence']}`", mode, _f(_get(im, "psnr_db")), _f(_get(im, "psnr_static_db")),
-                         _f(_get(im, "ssim"), 3), _f(_get(im, "ssim_static"), 3), _f(_get(im, "lpips"), 3),
+            rows.append([f"`{s['sequence']}`", mode, fmt_number(_get(im, "psnr_db")), fmt_number(_get(im, "psnr_static_db")),
+                         fmt_number(_get(im, "ssim"), 3), fmt_number(_get(im, "ssim_static"), 3), fmt_number(_get(im, "lpips"), 3),
                          str(_get(im, "frames") or "—"), ref_txt if mode == "gassidy" else ""])
     return _table(["sequence", "mode", "PSNR dB (all)", "PSNR dB (static)", "SSIM (all)", "SSIM (static)", "LPIPS",
                    "frames scored", "paper Gassidy PSNR / SSIM / LPIPS"], rows, right_from=2)
@@ -163,7 +165,7 @@ def _decision_table(seqs: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[
         objs = "; ".join(f"{oid} {o['class']}: moving {o['frames_moving']}, excluded {o['frames_excluded']} "
                          f"({o['frames_excluded_while_moving']} while moving)"
                          for oid, o in (d.get("objects") or {}).items())
-        rows.append([f"`{s['sequence']}`", str(d["frames"]), _f(d.get("precision")), _f(d.get("recall")),
+        rows.append([f"`{s['sequence']}`", str(d["frames"]), fmt_number(d.get("precision")), fmt_number(d.get("recall")),
                      f"{d['true_positives']} / {d['false_positives']} / {d['false_negatives']}", objs or "—"])
     table = _table(["sequence", "labelled frames", "precision", "recall", "TP / FP / FN",
                     "per object: frames moving, excluded (while moving)"], rows) if rows else []
@@ -183,7 +185,7 @@ def _speed_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
             for k in stages:
                 v = st.get(k)
                 cells.append("—" if v is None else f"{v['mean_ms']:.0f} ({v['frames']})")
-            rows.append([f"`{s['sequence']}`", mode, _f(sp.get("fps"), 3), _f(sp.get("wall_s"), 1), *cells])
+            rows.append([f"`{s['sequence']}`", mode, fmt_number(sp.get("fps"), 3), fmt_number(sp.get("wall_s"), 1), *cells])
     return _table(["sequence", "mode", "fps", "loop s", *(f"{k} ms" for k in stages)], rows, right_from=2)
 
 

@@ -49,12 +49,9 @@ def run_truth(spec: RunSpec, decisions: Sequence[dict]) -> RunTruth:
 def write_tum_trajectory(path: str | Path, traj) -> Path:
     """``traj`` (timestamps [N], poses_c2w [N, 4, 4]) as a TUM file, the format
     `gassidy eval --gt` and evo read."""
-    from gassidy_core.geometry import tum_from_pose_c2w
+    from gassidy_core.slam.outputs import TRAJECTORY_HEADER, tum_line
 
-    lines = ["# timestamp tx ty tz qx qy qz qw"]
-    for t, pose in zip(np.asarray(traj.timestamps), np.asarray(traj.poses_c2w)):
-        trans, quat = tum_from_pose_c2w(pose)
-        lines.append(f"{float(t):.6f} " + " ".join(f"{float(v):.9f}" for v in (*trans, *quat)))
+    lines = [tum_line(t, pose) for t, pose in zip(np.asarray(traj.timestamps), np.asarray(traj.poses_c2w))]
     path = Path(path)
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(TRAJECTORY_HEADER + "".join(line for line in lines if line is not None))
     return path

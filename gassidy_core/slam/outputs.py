@@ -59,6 +59,8 @@ __all__ = [
     "LinesRead",
     "decision_record",
     "read_trajectory_lines",
+    "tum_line",
+    "TRAJECTORY_HEADER",
     "read_decisions",
 ]
 
@@ -80,7 +82,7 @@ OBJECT_KEYS = (
     "id", "class", "p_dynamic", "dynamic_now", "excluded", "loss_flow", "static_streak", "frames_until_return",
 )  # fmt: skip
 
-_TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
+TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
 
 
 def _object_record(obj: ObjectDecision) -> dict[str, Any]:
@@ -114,12 +116,14 @@ def decision_record(event: FrameProcessed) -> dict[str, Any]:
     return json_ready(record)
 
 
-def _trajectory_line(event: FrameProcessed) -> str | None:
-    pose = np.asarray(event.pose_c2w, dtype=np.float64)
+def tum_line(timestamp: float, pose_c2w: np.ndarray) -> str | None:
+    """One TUM trajectory line (``timestamp tx ty tz qx qy qz qw``, newline included) of a
+    camera-to-world pose [4, 4]; None when the pose is not a finite 4x4 matrix."""
+    pose = np.asarray(pose_c2w, dtype=np.float64)
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         return None
     t, q = tum_from_pose_c2w(pose)
-    return f"{float(event.timestamp):.6f} " + " ".join(f"{v:.9f}" for v in (*t, *q)) + "\n"
+    return f"{float(timestamp):.6f} " + " ".join(f"{v:.9f}" for v in (*t, *q)) + "\n"
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -188,7 +192,7 @@ class RunWriter:
                 raise NotADirectoryError(f"not a directory: {self.out_dir}")
             self._trajectory = self._open(TRAJECTORY_FILE)
             self._decisions = self._open(DECISIONS_FILE)
-            self._trajectory.write_line(_TRAJECTORY_HEADER)
+            self._trajectory.write_line(TRAJECTORY_HEADER)
         except OSError as exc:
             self._close_files()
             raise GassidyError(
@@ -224,7 +228,7 @@ class RunWriter:
         # The decision line first: an interrupt between the two writes then leaves a frame
         # without a pose (as a non-finite pose does), never a pose without its decisions.
         self._decisions.write_line(json.dumps(decision_record(event), allow_nan=False) + "\n")
-        line = _trajectory_line(event)
+        line = tum_line(event.timestamp, event.pose_c2w)
         if line is None:
             # A non-finite pose would make the whole file unreadable for evo; the
             # decision line still records the frame.
