@@ -127,6 +127,17 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
     )
 
 
+def gaussian_covariances(quats: Tensor, log_scales: Tensor) -> Tensor:
+    """World covariances ``R S Sᵀ Rᵀ`` of 3D Gaussians (the 3DGS parameterisation).
+
+    quats: Tensor       # [N, 4] (w, x, y, z), any norm > 0
+    log_scales: Tensor  # [N, 3] log of the standard deviations along the rotated axes
+    returns: Tensor     # [N, 3, 3] symmetric positive definite
+    """
+    M = quat_to_rotmat(quats) * torch.exp(log_scales)[:, None, :]   # R S
+    return M @ M.transpose(-1, -2)
+
+
 def rotmat_to_quat(R: Tensor) -> Tensor:
     """Unit quaternion of a rotation matrix, with ``w >= 0``.
 

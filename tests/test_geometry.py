@@ -12,6 +12,7 @@ from gassidy_core.camera import Intrinsics
 from gassidy_core.geometry import (
     apply_pose_update,
     backproject_depth,
+    gaussian_covariances,
     hat,
     pose_c2w_from_tum,
     project_points,
@@ -261,3 +262,15 @@ def test_backproject_shape_mismatch() -> None:
     K = Intrinsics(fx=50.0, fy=45.0, cx=15.3, cy=9.7, width=32, height=24)
     with pytest.raises(ValueError, match="does not match"):
         backproject_depth(torch.ones(32, 24), K)
+
+
+def test_gaussian_covariances_match_scipy_rotation_and_scales() -> None:
+    """R diag(s^2) R^T built independently from scipy's rotation (x, y, z, w order)."""
+    rng = np.random.default_rng(3)
+    q_xyzw = rng.normal(size=(5, 4))
+    log_s = rng.normal(scale=0.5, size=(5, 3))
+    quats = torch.as_tensor(q_xyzw[:, [3, 0, 1, 2]] * 2.5)      # wxyz, not unit length
+    want = np.stack([R @ np.diag(np.exp(2 * s)) @ R.T
+                     for R, s in zip(Rotation.from_quat(q_xyzw).as_matrix(), log_s)])
+    got = gaussian_covariances(quats, torch.as_tensor(log_s)).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)

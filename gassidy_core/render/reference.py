@@ -13,27 +13,15 @@ import torch
 from torch import Tensor
 
 from gassidy_core.camera import Intrinsics
+from gassidy_core.geometry import gaussian_covariances
 from gassidy_core.render.model import (
     ALPHA_MAX,
     ALPHA_MIN,
     TRANSMITTANCE_MIN,
-    RenderSettings,
     RawRender,
+    RenderSettings,
     clamp_limits,
 )
-
-
-def _quat_to_rotmat(quats: Tensor) -> Tensor:  # [N, 4] (w, x, y, z) -> [N, 3, 3]
-    q = quats / quats.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(-1, 3, 3)
 
 
 def project(
@@ -68,9 +56,7 @@ def project(
         dim=-1,
     ).reshape(-1, 2, 3)
 
-    R = _quat_to_rotmat(quats)
-    M = R * torch.exp(log_scales)[:, None, :]          # R S
-    cov_world = M @ M.transpose(1, 2)                   # R S S^T R^T
+    cov_world = gaussian_covariances(quats, log_scales)  # R S S^T R^T
     cov_cam = R_wc @ cov_world @ R_wc.T
     cov2d = J @ cov_cam @ J.transpose(1, 2)
     cov2d = cov2d + settings.eps2d * torch.eye(2, dtype=means.dtype, device=means.device)

@@ -26,11 +26,18 @@ from gassidy_core.camera import Intrinsics
 from gassidy_core.config import GassidyConfig
 from gassidy_core.data.frame import Frame
 from gassidy_core.gaussians import GaussianMap
-from gassidy_core.geometry import se3_inverse
+from gassidy_core.geometry import gaussian_covariances, se3_inverse
 from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify
-from gassidy_core.slam.events import EventBus, FrameImages, FrameProcessed, KeyframeAdded, MapSnapshot, ObjectDecision
+from gassidy_core.slam.events import (
+    EventBus,
+    FrameImages,
+    FrameProcessed,
+    KeyframeAdded,
+    MapSnapshot,
+    ObjectDecision,
+)
 from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda
 from gassidy_core.slam.mapping import Keyframe, Mapper
@@ -169,14 +176,9 @@ class SlamSystem:
 
     def map_snapshot(self, frame_index: int, excluded: Iterable[int] = ()) -> MapSnapshot:
         """A display copy of the map (activated parameters, world covariances)."""
-        from gassidy_core.geometry import quat_to_rotmat
-
         g = self.gaussians
         with torch.no_grad():
-            R = quat_to_rotmat(torch.nn.functional.normalize(g.quats, dim=-1))
-            S = torch.exp(g.log_scales)
-            M = R * S[:, None, :]
-            cov = M @ M.transpose(1, 2)
+            cov = gaussian_covariances(g.quats, g.log_scales)
             return MapSnapshot(
                 frame=frame_index, means=g.means.numpy().astype(np.float32).copy(),
                 covariances=cov.numpy().astype(np.float32), colors=g.colors.clamp(0, 1).numpy().astype(np.float32).copy(),
