@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -28,6 +27,7 @@ from gassidy_core.gaussians import GaussianMap
 from gassidy_core.ply import load_ply
 from gassidy_core.segmentation import GroundTruthSegmenter
 from gassidy_core.slam import pipeline
+from gassidy_core.slam.control import RunControl
 from gassidy_core.slam.events import (
     EventBus,
     FrameProcessed,
@@ -303,19 +303,19 @@ def test_a_segmenter_that_throws_costs_that_frame_its_objects_only(tmp_path, cap
     assert summary.metrics["flags"]["segmenter_failed"] == 1
 
 
-def test_stop_event_and_ctrl_c_end_the_run_cleanly(tmp_path, monkeypatch, capsys):
+def test_a_stop_request_and_ctrl_c_end_the_run_cleanly(tmp_path, monkeypatch, capsys):
     ds = SyntheticDataset("walking", n_frames=8, width=W, height=H)
-    stop = threading.Event()
+    control = RunControl()
     events = []
     bus = EventBus()
     bus.subscribe(events.append)
 
     def stop_after_3(k):
         if k == 3:
-            stop.set()   # the viewer's stop button while frame 3 runs
+            control.stop()   # the viewer's stop button while frame 3 runs
 
     out = tmp_path / "stopped"
-    summary = run_sequence(ds, None, fast_cfg(), out, bus=bus, progress=False, stop=stop,
+    summary = run_sequence(ds, None, fast_cfg(), out, bus=bus, progress=False, control=control,
                            system_factory=fake_factory(on_frame=stop_after_3))
     assert summary.interrupted and summary.n_frames == 4
     assert len(read_trajectory_lines(out / "trajectory.txt").records) == 4

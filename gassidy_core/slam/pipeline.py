@@ -7,7 +7,7 @@ from its own thread): frames -> segmenter -> :class:`~gassidy_core.slam.system.S
 
 Faults (SPEC §9). An output folder that cannot be written fails before the first frame.
 A segmenter that throws costs that frame its objects (flag ``segmenter_failed``, one log
-line). Ctrl-C or ``stop.set()`` ends the run cleanly (``interrupted``). A dataset error in
+line). Ctrl-C or ``control.stop()`` ends the run cleanly (``interrupted``). A dataset error in
 the middle (a corrupt PNG at frame k) ends the run with ``error`` set and is re-raised as a
 :class:`GassidyError` naming the file once the outputs are closed. In every case the
 frames finished before the fault are in trajectory.txt and decisions.jsonl, and map.ply,
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -182,7 +181,7 @@ def _progress_bar(total: int, name: str, enabled: bool):
 
 
 def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConfig, out_dir: str | Path, *,
-                 bus: EventBus | None = None, progress: bool = True, stop: threading.Event | None = None,
+                 bus: EventBus | None = None, progress: bool = True,
                  system_factory: Callable[..., Any] | None = None,
                  labels: dict[str, FrameLabels] | None = None, control: RunControl | None = None,
                  thumbnail_width: int = 0, map_snapshots: bool = False) -> RunSummary:
@@ -191,12 +190,11 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
     ``segmenter``: instance source, or None for no objects; with ``slam.dynamic: false``
     (the baseline) its instances never reach the system and it is only run when labels
     exist (the static-pixel metrics need the moving objects' masks). ``bus``: extra
-    subscribers (the viewer); ``stop``: set from another thread to end the run after the
-    current frame. ``system_factory(cfg, intrinsics, bus, gt_trajectory)`` builds the
+    subscribers (the viewer). ``system_factory(cfg, intrinsics, bus, gt_trajectory)`` builds the
     system (default :class:`~gassidy_core.slam.system.SlamSystem`). ``labels``: ground
     truth motion labels by rgb stem (default: the folder's labels.json, or each synthetic
-    frame's own). ``control``: pause / step / stop and live config changes from another
-    thread (:class:`~gassidy_core.slam.control.RunControl`); changes apply from the next
+    frame's own). ``control``: pause / step / stop (after the current frame) and live
+    config changes from another thread (:class:`~gassidy_core.slam.control.RunControl`); changes apply from the next
     frame and are recorded in that frame's ``params_changed``. ``thumbnail_width`` > 0 and
     ``map_snapshots`` make the events carry images and map copies for a viewer.
     Returns the :class:`RunSummary`; raises GassidyError after closing the outputs when
@@ -231,7 +229,7 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
         base_stride, skip = cfg.data.stride, 0
         with _progress_bar(n_total, dataset.name, progress) as bar:
             while True:
-                if (stop is not None and stop.is_set()) or (control is not None and not control.wait_for_frame()):
+                if control is not None and not control.wait_for_frame():
                     interrupted = True
                     break
                 changed: list[str] = []
