@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from app.bench.runs import RunResult
+from gassidy_core.slam.outputs import CONFIG_FILE
 
 __all__ = ["SCHEMA", "MODES", "run_record", "build_report", "write_report", "render_markdown"]
 
@@ -42,7 +43,7 @@ def run_record(result: RunResult, base: Path) -> dict[str, Any]:
     import yaml
 
     m = result.metrics or {}
-    cfg_file = Path(result.spec.out_dir) / "config.yaml"
+    cfg_file = Path(result.spec.out_dir) / CONFIG_FILE
     config = None
     if cfg_file.is_file():
         text = cfg_file.read_text()

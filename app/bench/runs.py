@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from gassidy_core.slam.outputs import METRICS_FILE
+
 __all__ = ["RunSpec", "RunResult", "execute", "run_local", "run_ray", "ray_unavailable_reason",
            "default_threads", "usable_cores", "ENGINES"]
 
@@ -128,7 +130,7 @@ def _error_line(stderr: str, returncode: int) -> str:
 def execute(spec: RunSpec, timeout_s: float | None = None) -> RunResult:
     """Run ``spec`` as a subprocess and read its metrics.json. Never raises for a failing
     run: the failure is in the result (exit code, message, stderr tail)."""
-    metrics_file = Path(spec.out_dir) / "metrics.json"
+    metrics_file = Path(spec.out_dir) / METRICS_FILE
     if metrics_file.is_file():  # a failed rerun must not be credited with the last run's numbers
         metrics_file.unlink()
     env = dict(os.environ)

@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from app.bench.runs import RunSpec
+from gassidy_core.slam.outputs import CONFIG_FILE
 
 __all__ = ["RunTruth", "run_truth", "write_tum_trajectory"]
 
@@ -31,7 +32,7 @@ def run_truth(spec: RunSpec, decisions: Sequence[dict]) -> RunTruth:
     from gassidy_core.slam.metrics import as_eval_trajectory
     from gassidy_core.slam.pipeline import dataset_from_config, dataset_labels
 
-    cfg = load_config(Path(spec.out_dir) / "config.yaml")
+    cfg = load_config(Path(spec.out_dir) / CONFIG_FILE)
     ds = dataset_from_config(spec.source, cfg, spec.data_root, is_path=spec.is_path)
     gt = as_eval_trajectory(ds.gt_trajectory(), f"{ds.name} ground truth")
     stems = {int(d["frame"]): f"{float(d['timestamp']):.6f}" for d in decisions}

@@ -192,15 +192,20 @@ def _plots(name: str, by_mode: dict, out: Path, runs_dir: Path, plots) -> tuple[
     from app.bench.suites import slug
     from app.bench.truth import run_truth, write_tum_trajectory
     from gassidy_core.eval.trajectory import load_tum_trajectory
-    from gassidy_core.slam.outputs import read_decisions
+    from gassidy_core.slam.outputs import (
+        CONFIG_FILE,
+        DECISIONS_FILE,
+        TRAJECTORY_FILE,
+        read_decisions,
+    )
 
     made: dict[str, str] = {}
-    ran = {m: r for m, r in by_mode.items() if (Path(r.spec.out_dir) / "config.yaml").is_file()}
+    ran = {m: r for m, r in by_mode.items() if (Path(r.spec.out_dir) / CONFIG_FILE).is_file()}
     if not ran:
         return made, "no run wrote outputs"
     try:
         main = ran.get("gassidy") or next(iter(ran.values()))
-        dec_file = Path(main.spec.out_dir) / "decisions.jsonl"
+        dec_file = Path(main.spec.out_dir) / DECISIONS_FILE
         decisions = read_decisions(dec_file).records if dec_file.is_file() else []
         truth = run_truth(main.spec, decisions)
         if truth.gt is not None:
@@ -208,7 +213,7 @@ def _plots(name: str, by_mode: dict, out: Path, runs_dir: Path, plots) -> tuple[
         estimates = {}
         for mode, r in ran.items():
             try:
-                estimates[mode] = load_tum_trajectory(Path(r.spec.out_dir) / "trajectory.txt")
+                estimates[mode] = load_tum_trajectory(Path(r.spec.out_dir) / TRAJECTORY_FILE)
             except Exception:  # noqa: BLE001 - a run with no pose line has nothing to draw
                 continue
         traj_png = plots.trajectory_top_view(out / "plots" / f"{slug(name)}_trajectory.png", truth.gt, estimates,
