@@ -17,6 +17,7 @@ import numpy as np
 from gassidy_core.camera import Intrinsics
 from gassidy_core.errors import DatasetError
 from gassidy_core.data.frame import Frame
+from gassidy_core.data.resize import downscale_depth
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,8 @@ class Dataset:
 
     Options (every dataset): ``start`` (first raw frame, 0-based), ``stride`` (take every
     n-th raw frame), ``max_frames`` (0 = all), ``width``/``height`` (processing resolution;
-    rgb resized with ``cv2.INTER_AREA``, depth with ``cv2.INTER_NEAREST``, intrinsics via
+    rgb resized with ``cv2.INTER_AREA``, depth with :func:`~gassidy_core.data.resize.downscale_depth`
+    (block means at the colour's pixel centres), intrinsics via
     :meth:`Intrinsics.scaled`; giving only one keeps the aspect ratio), ``depth_scale``
     (raw depth units per metre). ``ds[i]`` is the i-th selected frame and ``Frame.index == i``.
     """
@@ -133,8 +135,7 @@ class Dataset:
         h, w = frame.depth_m.shape
         if (w, h) != (k.width, k.height):
             frame.rgb = cv2.resize(frame.rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
-            frame.depth_m = cv2.resize(frame.depth_m, (k.width, k.height),
-                                       interpolation=cv2.INTER_NEAREST)
+            frame.depth_m = downscale_depth(frame.depth_m, k.width, k.height)
         frame.intrinsics = k
         return frame
 
