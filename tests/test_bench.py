@@ -45,7 +45,7 @@ def test_report_holds_tables_machine_commit_config_and_plots(bench):
     assert isinstance(r["git"]["dirty"], (bool, type(None)))
     assert r["settings"]["overrides"][-len(FAST):] == FAST   # the user's --set come after the suite's
     [seq] = r["sequences"]
-    assert seq["sequence"] == "synthetic/walking" and seq["reference"] == {"ate": {}, "map": {}}
+    assert seq["sequence"] == "synthetic/walking" and seq["reference"] == {"ate": {}, "map": {}, "others_ate_cm": {}}
     assert set(seq["runs"]) == {"gassidy", "baseline"}
     for mode, run in seq["runs"].items():
         assert run["ok"] and run["error"] is None and run["frames"] == FRAMES
@@ -190,3 +190,15 @@ def test_published_numbers_match_the_papers_tables():
             assert round(getattr(MAP_QUALITY["gs_slam"][s], metric) * scale, 1) == vals[0]
             assert round(getattr(MAP_QUALITY["gassidy"][s], metric) * scale, 1) == vals[-1]
     assert reference_for("bonn/person_tracking") == reference_for("bonn/ps_track")
+
+
+def test_real_suite_names_the_shared_slices_with_published_references():
+    """`--suite real` is the two real slices; their rows carry other systems' published
+    whole-sequence ATE as reference columns (and `all` does not pull them in)."""
+    from app.bench.suites import _candidates
+
+    assert SUITES["real"] == ("bonn/crowd", "tum/fr1_rpy")
+    assert "bonn/crowd" not in _candidates("all", full=True)
+    ref = reference_for("bonn/crowd")
+    assert ref["others_ate_cm"]["DynaSLAM"] == 1.6 and ref["ate"] == {}
+    assert reference_for("tum/fr1_rpy")["others_ate_cm"]["ORB-SLAM3"] == 2.2

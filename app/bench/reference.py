@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["PublishedAte", "PublishedMap", "ATE", "MAP_QUALITY", "reference_for"]
+__all__ = ["PublishedAte", "PublishedMap", "ATE", "MAP_QUALITY", "OTHERS_ATE_CM", "reference_for"]
 
 
 @dataclass(frozen=True)
@@ -79,6 +79,16 @@ MAP_QUALITY: dict[str, dict[str, PublishedMap]] = {
     },
 }
 
+# Other systems' published whole-sequence ATE RMSE (cm) on the sequences whose opening
+# seconds are the real slices in ../shared/data (its README lists them with the sources).
+# References only: those runs used every frame of the sequence; ours use the slice.
+OTHERS_ATE_CM: dict[str, dict[str, float]] = {
+    "bonn/crowd": {"DynaSLAM": 1.6, "DDN-SLAM": 1.8, "YOLO-SLAM": 3.3, "ORB-SLAM2": 4.9, "ReFusion": 20.4,
+                   "WildGS-SLAM (mono)": 1.5, "MonoGS (mono)": 11.3},
+    "tum/fr1_rpy": {"ADD-SLAM": 1.7, "DVO-SLAM": 2.0, "ORB-SLAM3": 2.2, "MonoGS": 2.6, "SplaTAM": 3.2,
+                    "NICE-SLAM": 3.4},
+}
+
 # Short-name aliases the registry also accepts for the same folders.
 _ALIASES = {"bonn/person_tracking": "bonn/ps_track", "bonn/person_tracking2": "bonn/ps_track2",
             "bonn/moving_nonobstructing_box2": "bonn/mv_box2"}
@@ -90,4 +100,4 @@ def reference_for(sequence: str) -> dict:
     key = _ALIASES.get(sequence, sequence)
     ate = {m: vars(t[key]) for m, t in ATE.items() if key in t}
     quality = {m: vars(t[key]) for m, t in MAP_QUALITY.items() if key in t}
-    return {"ate": ate, "map": quality}
+    return {"ate": ate, "map": quality, "others_ate_cm": dict(OTHERS_ATE_CM.get(key, {}))}

@@ -136,9 +136,14 @@ def _tracking_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
         rows.append([f"`{s['sequence']}`", str(_get(g, "frames") or "—"),
                      fmt_number(_get(g, "trajectory", "ate_rmse_cm")), fmt_number(_get(g, "trajectory", "ate_std_cm")),
                      fmt_number(_get(b, "trajectory", "ate_rmse_cm")), fmt_number(_get(b, "trajectory", "ate_std_cm")),
-                     _ref_ate(s, "gassidy"), _ref_ate(s, "gs_slam")])
+                     _ref_ate(s, "gassidy"), _ref_ate(s, "gs_slam"), _others(s)])
     return _table(["sequence", "frames", "Gassidy ATE RMSE", "Gassidy Std", "baseline ATE RMSE", "baseline Std",
-                   "paper Gassidy RMSE / Std", "paper GS-SLAM RMSE / Std"], rows)
+                   "paper Gassidy RMSE / Std", "paper GS-SLAM RMSE / Std", "others, published RMSE"], rows)
+
+
+def _others(seq: Mapping[str, Any]) -> str:
+    others = _get(seq, "reference", "others_ate_cm") or {}
+    return ", ".join(f"{name} {value:.1f}" for name, value in others.items()) or "—"
 
 
 def _map_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -148,10 +153,14 @@ def _map_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
         ref_txt = "—" if ref is None else f"{ref['psnr_db']:.1f} / {ref['ssim']:.3f} / {ref['lpips']:.3f}"
         for mode in MODES:
             im = _get(s["runs"].get(mode), "images")
+            ghosts = _get(im, "ghost_fraction")
             rows.append([f"`{s['sequence']}`", mode, fmt_number(_get(im, "psnr_db")), fmt_number(_get(im, "psnr_static_db")),
+                         fmt_number(_get(im, "psnr_static_depth_db")),
                          fmt_number(_get(im, "ssim"), 3), fmt_number(_get(im, "ssim_static"), 3), fmt_number(_get(im, "lpips"), 3),
+                         fmt_number(100 * ghosts if ghosts is not None else None, 2),
                          str(_get(im, "frames") or "—"), ref_txt if mode == "gassidy" else ""])
-    return _table(["sequence", "mode", "PSNR dB (all)", "PSNR dB (static)", "SSIM (all)", "SSIM (static)", "LPIPS",
+    return _table(["sequence", "mode", "PSNR dB (all)", "PSNR dB (static)", "PSNR dB (static, with depth)",
+                   "SSIM (all)", "SSIM (static)", "LPIPS", "ghost pixels %",
                    "frames scored", "paper Gassidy PSNR / SSIM / LPIPS"], rows, right_from=2)
 
 

@@ -18,8 +18,13 @@ SUITES: dict[str, tuple[str, ...]] = {
     "synthetic": ("synthetic/walking", "synthetic/moved_box", "synthetic/static"),
     "tum": ("tum/walk_xyz", "tum/walk_half", "tum/walk_static", "tum/sit_half"),
     "bonn": ("bonn/balloon", "bonn/balloon2", "bonn/ps_track", "bonn/ps_track2", "bonn/mv_box2"),
+    # The real slices in ../shared/data (GASSIDY_DATA=../shared/data): people walking close
+    # to a hand-held Kinect, and a static office under fast rotation.
+    "real": ("bonn/crowd", "tum/fr1_rpy"),
 }
 SUITE_NAMES = (*SUITES, "all")
+# "all" is the paper's tables and the synthetic scenes; the real slices are a suite of their own.
+_ALL = ("synthetic", "tum", "bonn")
 # The full synthetic suite also runs the crowd (three people close to the camera).
 _FULL_EXTRA = {"synthetic": ("synthetic/crowd",)}
 
@@ -87,7 +92,7 @@ def _short_reason(name: str, data_root: str | None) -> str | None:
 def _candidates(suite: str, full: bool) -> list[str]:
     if suite not in SUITE_NAMES:
         raise DatasetError(f"unknown suite {suite!r}; choose one of {', '.join(SUITE_NAMES)}")
-    names = list(SUITES) if suite == "all" else [suite]
+    names = list(_ALL) if suite == "all" else [suite]
     out: list[str] = []
     for n in names:
         out += SUITES[n]

@@ -30,6 +30,7 @@ TUM_SEQUENCES.update({
     "tum/fr1_desk": "rgbd_dataset_freiburg1_desk",
     "tum/fr1_xyz": "rgbd_dataset_freiburg1_xyz",
     "tum/fr1_room": "rgbd_dataset_freiburg1_room",
+    "tum/fr1_rpy": "rgbd_dataset_freiburg1_rpy",
     "tum/fr2_xyz": "rgbd_dataset_freiburg2_xyz",
     "tum/fr3_office": "rgbd_dataset_freiburg3_long_office_household",
 })
