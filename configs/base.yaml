@@ -20,16 +20,26 @@ tracking:
   lr_rotation: 0.005     # > 0; Adam, per iteration (measured: recovers 3 cm / 2 deg, tests/test_tracking.py)
   lr_translation: 0.005  # > 0
   fine_lr_decay: 0.97    # (0, 1]; fine-phase learning rates shrink by this factor per iteration
-  constant_velocity: false  # start from a constant-velocity prediction instead of the previous pose
-  exposure: false        # optimise a per-frame affine exposure correction
+  constant_velocity: true  # start from a constant-velocity prediction instead of the previous pose
+                         # (a predicted step above 10 cm / 10 deg is a failure, not a velocity)
+  exposure: true         # optimise a per-frame affine exposure correction (auto exposure), as MonoGS
   resolution_scale: 0.5  # (0, 1]; tracking renders at this fraction of the processing resolution
   pyramid_levels: 1      # >= 1; coarse-to-fine pyramid levels
+  fine_solver: adam      # adam (Adam on L_B + included L_O, the paper's reading) | gauss_newton (dense
+                         # RGB-D Gauss-Newton against the map rendered at the coarse pose and the previous frame)
+  previous_frame_weight: 1.0  # >= 0; gauss_newton: the previous frame's weight against the map's (0 = map alone)
+  gn_levels: 3           # >= 1; gauss_newton: pyramid levels
+  gn_iters: 10           # >= 1; gauss_newton: iterations per level
 
 dynamics:
   theta: 0.999           # (0, 1); dynamic this frame when P(dynamic) > theta
   aic_rule: lower        # lower (lower AIC wins) | paper_literal (1 component when AIC_2 > 0, as the paper's §IV)
   static_frames_to_return: 3  # >= 1; consecutive static frames before an excluded object is used again
   gmm_max_components: 2  # 1 or 2; 1 = nothing is ever dynamic
+  evidence: flows_and_depth  # flows (the paper: loss flows -> GMM -> theta alone) | flows_and_depth (or the
+                         # object's pixels disagree with the map's depth at the tracked pose)
+  depth_margin_m: 0.15   # > 0; observed and rendered depth further apart than this disagree (metres)
+  depth_conflict: 0.3    # [0, 1]; flows_and_depth: dynamic when more than this share of its pixels disagree
   seed: 0                # GMM random seed
 
 keyframes:
@@ -37,6 +47,7 @@ keyframes:
   oc_min: 0.2            # [0, 1]; ... and the overlap coefficient > this
   translation_frac: 0.08 # > 0; or when translation since the last keyframe > this * median depth
   max_gap: 30            # >= 1; or at least every this many frames
+  max_uncovered: 0.1     # [0, 1]; or when more than this share of the pixels with depth shows no map (1 = off)
 
 mapping:
   window_size: 8         # >= 1; keyframes optimised together
@@ -55,6 +66,8 @@ mapping:
   threaded: false        # mapping in its own thread (results must not depend on timing)
   reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped
                          # object can be judged static and return (false: none from dynamic pixels)
+  carve_margin_m: 0.15   # >= 0; on keyframes remove Gaussians the sensor sees through (in front of every
+                         # observed depth around their pixel by more than this, metres): ghosts; 0 = off
 
 slam:
   dynamic: true          # false = the static GS-SLAM-style baseline (no masks, lifecycle, pruning)

@@ -4,3 +4,8 @@ inherit_from: base.yaml
 mapping:
   downsample_first: 64
   downsample_keyframe: 256
+
+# Processed at 320x240 like TUM (configs/tum.yaml says why); 0 = native 640x480.
+data:
+  width: 320
+  height: 240

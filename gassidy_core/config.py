@@ -307,12 +307,25 @@ class TrackingConfig(_Section):
         0.97, "fine phase: learning rates shrink by this factor every iteration (1 = constant)",
         range=(0, 1), closed=_LEFT_OPEN,
     )
-    constant_velocity: bool = _field(False, "start from a constant-velocity prediction instead of the previous pose")
-    exposure: bool = _field(False, "optimise a per-frame affine exposure (brightness) correction")
+    constant_velocity: bool = _field(
+        True, "start from a constant-velocity prediction instead of the previous pose (a predicted step above "
+        "10 cm or 10 deg is taken as a tracking failure and not extrapolated)"
+    )
+    exposure: bool = _field(True, "optimise a per-frame affine exposure (brightness) correction, as MonoGS")
     resolution_scale: float = _field(
         0.5, "tracking renders at this fraction of the processing resolution", range=(0, 1), closed=_LEFT_OPEN
     )
     pyramid_levels: int = _field(1, "coarse-to-fine image pyramid levels (1 = single level)", range=(1, None))
+    fine_solver: Literal["adam", "gauss_newton"] = _field(
+        "adam", "fine phase: adam = Adam on L_B + the included objects' L_O (the paper's reading); "
+        "gauss_newton = dense RGB-D Gauss-Newton against the map rendered at the coarse pose (the same pixels) "
+        "and the previous frame",
+    )
+    previous_frame_weight: float = _field(
+        1.0, "gauss_newton: weight of the previous frame against the map's (0 = the map alone)", range=(0, None)
+    )
+    gn_levels: int = _field(3, "gauss_newton: image pyramid levels", range=(1, None))
+    gn_iters: int = _field(10, "gauss_newton: iterations per pyramid level", range=(1, None))
 
 
 @dataclass(frozen=True)
@@ -329,6 +342,15 @@ class DynamicsConfig(_Section):
         3, "consecutive static classifications before an excluded object is used again", range=(1, None)
     )
     gmm_max_components: int = _field(2, "largest GMM component count tried (1 = never dynamic)", range=(1, 2))
+    evidence: Literal["flows", "flows_and_depth"] = _field(
+        "flows_and_depth", "what makes an object dynamic: flows = the paper's loss flows -> GMM -> theta alone; "
+        "flows_and_depth = that, or its pixels disagreeing with the map's depth (depth_conflict)"
+    )
+    depth_margin_m: float = _field(0.15, "observed and rendered depth further apart than this disagree (metres)",
+                                   **_POSITIVE)
+    depth_conflict: float = _field(
+        0.3, "flows_and_depth: dynamic when more than this share of the object's pixels disagree", range=(0, 1)
+    )
     seed: int = _field(0, "random seed of the GMM fit")
 
 
@@ -347,6 +369,10 @@ class KeyframeConfig(_Section):
         **_POSITIVE,
     )
     max_gap: int = _field(30, "keyframe at least every this many frames", range=(1, None))
+    max_uncovered: float = _field(
+        0.1, "keyframe when more than this share of the frame's pixels with depth shows no map (1 = off)",
+        range=(0, 1),
+    )
 
 
 @dataclass(frozen=True)
@@ -379,6 +405,11 @@ class MappingConfig(_Section):
         True, "on keyframes, re-seed excluded objects from their current pixels as probation Gaussians "
         "(hidden from tracking and from other views), so an object that stopped can be judged static "
         "again and return; false = SPEC section 5 read literally (no Gaussians from dynamic pixels)",
+    )
+    carve_margin_m: float = _field(
+        0.15, "on keyframes, remove Gaussians the sensor sees through: in front of every observed depth "
+        "around their pixel by more than this (metres; 0 = off). Removes ghosts of objects that moved on, "
+        "whatever their id", range=(0, None),
     )
 
 

@@ -454,6 +454,7 @@ def test_decisions_schema_keys_exact(tmp_path: Path) -> None:
     assert r["objects"][0] == {
         "id": 5, "class": "person", "p_dynamic": 0.25, "dynamic_now": False, "excluded": True,
         "loss_flow": [-0.1, 1.0, 0.05], "static_streak": 1, "frames_until_return": 2,
+        "depth_conflict": None, "dynamic_by": "",   # no map evidence in this hand-made event
     }  # fmt: skip
     assert records[0]["objects"][0]["p_dynamic"] is None  # NaN is not JSON
 
@@ -556,3 +557,18 @@ def test_write_map_and_nonfinite_pose(tmp_path: Path, caplog: pytest.LogCaptureF
     assert len(load_ply(tmp_path / "map.ply")) == 8
     assert read_trajectory_lines(tmp_path / "trajectory.txt").records == []
     assert len(read_decisions(tmp_path / "decisions.jsonl").records) == 1 and "not a finite" in caplog.text
+
+
+def test_keyframe_when_the_view_shows_too_little_map() -> None:
+    """The Gaussians a view touches can overlap the last keyframe's completely while the
+    view has moved on to surface the map lacks: the uncovered share makes the keyframe."""
+    sel = KeyframeSelector(max_uncovered=0.1)
+    ids = torch.arange(100)
+    pose = np.eye(4)
+    assert sel.decide(0, ids, pose, 2.0).is_keyframe
+    d = sel.decide(1, ids, pose, 2.0, uncovered=0.05)
+    assert not d.is_keyframe
+    d = sel.decide(2, ids, pose, 2.0, uncovered=0.25)
+    assert d.is_keyframe and d.reason == "uncovered"
+    with pytest.raises(ValueError, match="max_uncovered"):
+        KeyframeSelector(max_uncovered=1.5)

@@ -110,7 +110,8 @@ class KeyframeSelector:
     the next calls. Defaults are SPEC §4 step 5 / GS-SLAM (``KeyframeConfig``).
     """
 
-    def __init__(self, iou_max: float = 0.8, oc_min: float = 0.2, translation_frac: float = 0.08, max_gap: int = 30):
+    def __init__(self, iou_max: float = 0.8, oc_min: float = 0.2, translation_frac: float = 0.08, max_gap: int = 30,
+                 max_uncovered: float = 1.0):
         if not 0 < iou_max <= 1:
             raise ValueError(f"KeyframeSelector: iou_max must be in (0, 1], got {iou_max!r}")
         if not 0 <= oc_min <= 1:
@@ -123,11 +124,14 @@ class KeyframeSelector:
         self.oc_min = float(oc_min)
         self.translation_frac = float(translation_frac)
         self.max_gap = int(max_gap)
+        if not 0 <= max_uncovered <= 1:
+            raise ValueError(f"KeyframeSelector: max_uncovered must be in [0, 1], got {max_uncovered!r}")
+        self.max_uncovered = float(max_uncovered)
         self.reset()
 
     @classmethod
     def from_config(cls, cfg) -> "KeyframeSelector":  # cfg: gassidy_core.config.KeyframeConfig
-        return cls(cfg.iou_max, cfg.oc_min, cfg.translation_frac, cfg.max_gap)
+        return cls(cfg.iou_max, cfg.oc_min, cfg.translation_frac, cfg.max_gap, cfg.max_uncovered)
 
     def reset(self) -> None:
         """Forget the last keyframe: the next frame is a keyframe."""
@@ -146,6 +150,7 @@ class KeyframeSelector:
         pose_c2w: Tensor | np.ndarray,
         median_depth_m: float,
         uids: Tensor | np.ndarray | None = None,
+        uncovered: float = 0.0,
     ) -> KeyframeDecision:
         """Is this frame a keyframe? See the module docstring for the rules and the id contract.
 
@@ -153,6 +158,9 @@ class KeyframeSelector:
         pose_c2w: [4, 4] camera-to-world of this frame
         median_depth_m: median valid depth of this frame; when it is not finite or <= 0
             (no valid depth) the translation rule is skipped
+        uncovered: share of the frame's pixels with depth where the map renders nothing:
+            the view has moved on to surfaces the map lacks (the Gaussians the view touches
+            can still overlap the last keyframe's well, since new surface has none)
         """
         ids = _as_ids(visible, uids)
         centre = _camera_centre(pose_c2w)
@@ -172,6 +180,8 @@ class KeyframeSelector:
             reasons.append("translation")
         if frame_index - self._last_index >= self.max_gap:
             reasons.append("max_gap")
+        if uncovered > self.max_uncovered:
+            reasons.append("uncovered")
         if reasons:
             self._commit(frame_index, ids, centre)
         return KeyframeDecision(bool(reasons), "+".join(reasons) or "none", iou, oc, translation_m)

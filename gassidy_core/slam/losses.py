@@ -39,6 +39,7 @@ __all__ = [
     "component_losses",
     "masked_loss",
     "isotropic_scale_regulariser",
+    "apply_exposure",
 ]
 
 #: The id of the background in an id image (the same as ``GaussianMap``'s background).
@@ -348,3 +349,12 @@ def isotropic_scale_regulariser(log_scales: Tensor) -> Tensor:
         return log_scales.sum() * 0.0
     s = log_scales.exp()
     return (s - s.mean(dim=1, keepdim=True)).abs().mean()
+
+
+def apply_exposure(color: Tensor, a: Tensor | float, b: Tensor | float) -> Tensor:
+    """The affine brightness model of a camera with auto exposure: ``exp(a) * color + b``
+    (MonoGS's per-frame exposure; a = b = 0 is the map's own brightness)."""
+    if isinstance(a, float) and a == 0.0 and isinstance(b, float) and b == 0.0:
+        return color
+    gain = a.exp() if isinstance(a, Tensor) else float(np.exp(a))
+    return color * gain + b

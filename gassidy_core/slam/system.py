@@ -26,10 +26,10 @@ from gassidy_core.camera import Intrinsics
 from gassidy_core.config import GassidyConfig
 from gassidy_core.data.frame import Frame
 from gassidy_core.gaussians import GaussianMap
-from gassidy_core.geometry import gaussian_covariances, se3_inverse
+from gassidy_core.geometry import gaussian_covariances, se3_inverse, se3_log
 from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.segmentation.base import Instance
-from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify
+from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify, depth_conflicts
 from gassidy_core.slam.events import (
     EventBus,
     FrameImages,
@@ -40,15 +40,19 @@ from gassidy_core.slam.events import (
 )
 from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda
+from gassidy_core.slam.odometry import Reference, align_frame
 from gassidy_core.slam.mapping import Keyframe, Mapper
-from gassidy_core.slam.tracking import Tracker, make_tracking_frame
+from gassidy_core.slam.tracking import PhaseResult, Tracker, make_tracking_frame
 
 log = logging.getLogger("gassidy.slam")
 
+CV_MAX_STEP_M = 0.1          # constant-velocity prediction only below this motion per frame
+CV_MAX_STEP_RAD = np.radians(10.0)
 ATE_EVERY = 10  # frames between running-ATE updates (an SVD over all poses so far)
 UNUSABLE_ID = -1     # id-image value of pixels no tracking loss may use (SlamSystem._mask_unusable)
 GHOST_ALPHA = 0.1    # rendered weight of excluded objects' Gaussians above which a pixel is a ghost
 UNCOVERED_ALPHA = 0.5  # rendered opacity below which the map does not cover a pixel
+GN_MIN_ALPHA = 0.95  # rendered opacity a pixel needs to serve as reference of the Gauss-Newton fine phase
 
 
 def id_image_from_instances(instances: Iterable[Instance], shape: tuple[int, int]) -> np.ndarray:
@@ -105,7 +109,9 @@ class SlamSystem:
         self.lifecycle = LifecycleTable(cfg.dynamics.static_frames_to_return)
         self.selector = KeyframeSelector.from_config(cfg.keyframes)
         self.mapper = Mapper(cfg.mapping, cfg.loss, intrinsics, self.render_settings, seed=cfg.dynamics.seed)
-        for key, on in (("mapping.threaded", cfg.mapping.threaded), ("tracking.exposure", cfg.tracking.exposure),
+        self.exposure = (0.0, 0.0)  # the last tracked frame's (log gain, bias), tracking.exposure
+        self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
+        for key, on in (("mapping.threaded", cfg.mapping.threaded),
                         ("tracking.pyramid_levels > 1", cfg.tracking.pyramid_levels > 1)):
             if on:
                 log.warning("%s is not implemented yet; running without it", key)
@@ -133,7 +139,12 @@ class SlamSystem:
         T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1]))
         if self.cfg.tracking.constant_velocity and len(self.poses_c2w) >= 2:
             T_prev2 = se3_inverse(torch.as_tensor(self.poses_c2w[-2]))
-            return T_prev @ se3_inverse(T_prev2) @ T_prev
+            step = T_prev @ se3_inverse(T_prev2)
+            xi = se3_log(step)
+            # A motion beyond what a hand-held camera does between frames is a tracking
+            # failure, not a velocity: extrapolating it would compound the error every frame.
+            if float(xi[:3].norm()) <= CV_MAX_STEP_M and float(xi[3:].norm()) <= CV_MAX_STEP_RAD:
+                return step @ T_prev
         return T_prev
 
     def _mask_unusable(self, id_image: np.ndarray, excluded: set[int], T_w2c: torch.Tensor) -> np.ndarray:
@@ -161,6 +172,56 @@ class SlamSystem:
         masked = id_image.copy()
         masked[unusable] = UNUSABLE_ID
         return masked
+
+    def _fine_gauss_newton(self, tf, T_start: torch.Tensor, exposure: tuple[float, float],
+                           included: set[int]) -> PhaseResult:
+        """The fine phase by Gauss-Newton (``tracking.fine_solver: gauss_newton``).
+
+        References: the map rendered at ``T_start`` (the coarse pose), on the pixels the
+        fine phase uses (background and the included objects, not ghosts, where the map is
+        opaque), lambda-weighted like L_t; and the previous frame as observed (its
+        background pixels with depth) at its own pose, weighted by
+        ``tracking.previous_frame_weight``. The map bounds the drift; the previous frame
+        is an unbiased picture of the same surfaces (the map's rendered depth sits a few
+        millimetres in front of what it was fitted to), so together they are better than
+        either (measured: README "Real data"). A rejected alignment keeps ``T_start``."""
+        t = self.cfg.tracking
+        with torch.no_grad():
+            ref = render_map(self.gaussians, T_start.to(torch.float32), tf.intrinsics, self.render_settings)
+        ids = tf.id_image
+        usable = ids == 0
+        if included:
+            usable |= torch.isin(ids, torch.tensor(sorted(included), dtype=ids.dtype))
+        # Only opaque pixels: at partial coverage the render is darkened by the black background.
+        refs = [Reference(ref.color, ref.depth, usable & (ref.alpha > GN_MIN_ALPHA) & (ref.depth > 0),
+                          T_start.to(torch.float64), 1.0, tf.lam, exposure)]
+        prev = self._previous
+        if t.previous_frame_weight > 0 and prev is not None and prev.rgb.shape == tf.rgb.shape:
+            T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))
+            refs.append(Reference(prev.rgb, prev.depth_m, (prev.depth_m > 0) & (prev.id_image == 0), T_prev,
+                                  t.previous_frame_weight))
+        t0 = time.perf_counter()
+        res = align_frame(refs, tf.rgb, tf.depth_m, tf.intrinsics, T_start, levels=t.gn_levels, iters=t.gn_iters)
+        return PhaseResult(res.T_w2c, res.iterations, np.zeros((0, 1)), converged=res.ok,
+                           time_ms=(time.perf_counter() - t0) * 1e3, exposure=res.exposures[0])
+
+    def _plausible_step(self, T: torch.Tensor, T_prev: torch.Tensor, tf, exposure: tuple[float, float]) -> bool:
+        """Is ``T`` a believable pose after ``T_prev``: within the constant-velocity cap of
+        motion per frame, and no worse explained by the map than ``T_prev``?"""
+        step = se3_log(T.to(torch.float64) @ se3_inverse(T_prev))
+        if not bool(torch.isfinite(step).all()):
+            return False
+        if float(step[:3].norm()) > CV_MAX_STEP_M or float(step[3:].norm()) > CV_MAX_STEP_RAD:
+            return False
+        here = self.tracker.background_loss(self.gaussians, T, tf, exposure)
+        before = self.tracker.background_loss(self.gaussians, T_prev, tf, exposure)
+        return not (np.isfinite(before) and (not np.isfinite(here) or here > before))
+
+    def _depth_conflicts(self, rendered: RenderOutput, tf, present: list[int]) -> dict[int, float]:
+        """Each object's share of pixels off the map's depth at the coarse pose
+        (:func:`gassidy_core.slam.dynamics.depth_conflicts`), at tracking resolution."""
+        return depth_conflicts(rendered.depth.detach().numpy(), rendered.alpha.detach().numpy(),
+                               tf.depth_m.numpy(), tf.id_image.numpy(), present, self.cfg.dynamics.depth_margin_m)
 
     def _update_ate(self) -> None:
         if self.gt_trajectory is None or len(self.poses_c2w) % ATE_EVERY:
@@ -214,13 +275,20 @@ class SlamSystem:
         ids_t = torch.as_tensor(id_image)
         decision: GmmDecision | None = None
         flows = None
+        conflicts: dict[int, float] = {}
+        dynamic_by: dict[int, str] = {}
         excluded: set[int] = set()
         iters = (0, 0)
+        # This frame at tracking resolution, for the next frame's frame-to-frame alignment.
+        observed = make_tracking_frame(frame.rgb, depth, id_image, [], self.intrinsics, lam,
+                                       cfg.tracking.resolution_scale) if cfg.tracking.fine_solver == "gauss_newton" \
+            else None
         # The map is seeded from the first frame with valid depth; until then there is
         # nothing to track against and the pose stays where it is (identity at the start).
         no_map = not len(self.gaussians)
         first = no_map and bool((depth > 0).any())
         last_render = None
+        tf = None
         if no_map:
             T = se3_inverse(torch.as_tensor(self.poses_c2w[-1])) if self.poses_c2w else torch.eye(4, dtype=torch.float64)
         if first:
@@ -236,34 +304,62 @@ class SlamSystem:
         elif not no_map:
             T_init = self._initial_pose()
             scale = cfg.tracking.resolution_scale
+            expo_init = self.exposure
             excluded_before = self.lifecycle.excluded_ids() if dynamic else set()
             ids_coarse = self._mask_unusable(id_image, excluded_before, T_init)
             tf = make_tracking_frame(frame.rgb, depth, ids_coarse, present, self.intrinsics, lam, scale)
-            coarse, flows = self.tracker.coarse(self.gaussians, T_init, tf)
+            coarse, flows = self.tracker.coarse(self.gaussians, T_init, tf, expo_init)
             timing["coarse"] = coarse.time_ms
             t0 = time.perf_counter()
             if dynamic and present and flows is not None:
                 d = cfg.dynamics
                 decision = classify(flows, d.theta, d.aic_rule, d.gmm_max_components, d.seed)
-            dyn_now = decision.dynamic_now if decision is not None else set()
+            dyn_now = set(decision.dynamic_now) if decision is not None else set()
+            dynamic_by.update({oid: "flows" for oid in dyn_now})
+            if dynamic and present and coarse.last_render is not None:
+                # Logged in both readings; a decision only with evidence = flows_and_depth.
+                conflicts = self._depth_conflicts(coarse.last_render, tf, present)
+                if cfg.dynamics.evidence == "flows_and_depth":
+                    for oid, c in conflicts.items():
+                        if c > cfg.dynamics.depth_conflict:
+                            dynamic_by[oid] = "flows+depth" if oid in dyn_now else "depth"
+                            dyn_now.add(oid)
             excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
             timing["gmm"] = (time.perf_counter() - t0) * 1e3
             if excluded != excluded_before:  # newly excluded objects may leave ghosts too
                 tf = make_tracking_frame(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
                                          present, self.intrinsics, lam, scale)
-            fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, set(present) - excluded)
+            if cfg.tracking.fine_solver == "gauss_newton":
+                fine = self._fine_gauss_newton(tf, coarse.T_w2c, coarse.exposure, set(present) - excluded)
+                if not fine.converged:
+                    flags.append("gauss_newton_rejected")
+            else:
+                fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, set(present) - excluded, coarse.exposure)
             timing["fine"] = fine.time_ms
             T = fine.T_w2c
+            T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))
+            if not self._plausible_step(T, T_prev, tf, fine.exposure):
+                # More motion than a hand-held camera makes between frames, or a pose the map
+                # explains worse than the last one: a lost frame. Keeping it would poison the
+                # velocity guess and the map (measured: fr1/rpy frame 43 ran away to metres).
+                T = T_prev
+                flags.append("tracking_rejected")
+                log.warning("frame %d (%s): tracking result rejected (implausible motion); kept the previous pose",
+                            frame.index, frame.stem)
+            if cfg.tracking.exposure:
+                self.exposure = fine.exposure
             iters = (coarse.iterations, fine.iterations)
             if coarse.nonfinite or fine.nonfinite:
                 flags.append("nonfinite_loss")
                 log.warning("frame %d (%s): non-finite loss, pose update rejected", frame.index, frame.stem)
-            if cfg.tracking.fine_max_iters and not fine.converged and not fine.nonfinite:
+            if cfg.tracking.fine_solver == "adam" and cfg.tracking.fine_max_iters and not fine.converged \
+                    and not fine.nonfinite:
                 flags.append("tracking_not_converged")
             last_render = fine.last_render or coarse.last_render
 
         pose_c2w = se3_inverse(T).numpy()
         self.poses_c2w.append(pose_c2w)
+        self._previous = observed if (observed is not None and not (no_map and not first)) else None
         self.timestamps.append(frame.timestamp)
 
         # Keyframe: co-visibility of the Gaussians this view touched vs the last keyframe's.
@@ -271,13 +367,20 @@ class SlamSystem:
             else torch.zeros(0, dtype=torch.int64)
         valid_depth = depth[depth > 0]
         median_depth = float(np.median(valid_depth)) if valid_depth.size else 1.0
-        kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth) if (first or not no_map) \
+        uncovered = 0.0
+        if last_render is not None and not first:
+            obs_depth = tf.depth_m if tf is not None else None
+            alpha = last_render.alpha.detach()
+            if obs_depth is not None and obs_depth.shape == alpha.shape and bool((obs_depth > 0).any()):
+                uncovered = float((alpha[obs_depth > 0] < UNCOVERED_ALPHA).float().mean())
+        kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth,
+                                    uncovered=uncovered) if (first or not no_map) \
             else KeyframeDecision(False, "none", float("nan"), float("nan"), 0.0)
         if kdec.is_keyframe and not first:
             t0 = time.perf_counter()
             self.n_keyframes += 1
             kf = Keyframe(self.n_keyframes - 1, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam,
-                          set(excluded))
+                          set(excluded), self.exposure)
             stats = self.mapper.add_keyframe(self.gaussians, kf, excluded)
             timing["mapping"] = (time.perf_counter() - t0) * 1e3
         if kdec.is_keyframe:
@@ -294,11 +397,13 @@ class SlamSystem:
             p = decision.p_dynamic.get(oid, float("nan")) if decision is not None else float("nan")
             objects.append(ObjectDecision(
                 id=oid, class_name=self.class_names.get(oid, "object"), p_dynamic=float(p),
-                dynamic_now=bool(decision is not None and oid in decision.dynamic_now),
+                dynamic_now=bool(dynamic_by.get(oid)),
                 excluded=oid in excluded,
                 static_streak=st.static_streak if st else 0,
                 frames_until_return=st.frames_until_return if st else 0,
                 loss_flow=[float(v) for v in flows.flow(oid)] if flows is not None else [],
+                depth_conflict=float(conflicts.get(oid, float("nan"))),
+                dynamic_by=dynamic_by.get(oid, ""),
             ))
         self._update_ate()
         timing["total"] = (time.perf_counter() - t_start) * 1e3 + timing.get("segmentation", 0.0)

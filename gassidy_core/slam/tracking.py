@@ -25,13 +25,15 @@ from torch import Tensor
 
 from gassidy_core.camera import Intrinsics
 from gassidy_core.config import TrackingConfig
+from gassidy_core.data.resize import downscale_depth
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_exp
 from gassidy_core.render import RenderOutput, RenderSettings, render
 from gassidy_core.slam.dynamics import LossFlows
-from gassidy_core.slam.losses import PixelSets, component_losses, pixel_sets
+from gassidy_core.slam.losses import PixelSets, apply_exposure, component_losses, pixel_sets
 
 COVERED_ALPHA = 0.5
+EXPOSURE_LR = 0.01  # Adam rate of the exposure (a, b), as MonoGS's tracking
 
 
 @dataclass
@@ -44,19 +46,21 @@ class TrackingFrame:
     sets: PixelSets             # background + one set per object, in ``object_ids`` order
     object_ids: list[int]       # objects present in the frame
     lam: float                  # lambda_a of the frame
+    id_image: Tensor | None = None  # [H, W] int64 ids at this resolution (-1 = unusable)
 
 
 def make_tracking_frame(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.ndarray, object_ids: list[int],
                         intrinsics: Intrinsics, lam: float, scale: float) -> TrackingFrame:
-    """Downscale a frame for tracking (area for colour, nearest for depth and ids, so no
-    invalid depth is averaged into a valid one and masks keep integer ids)."""
+    """Downscale a frame for tracking (area for colour; block means of agreeing valid
+    depth at the same pixel centres, so no hole or edge is averaged into a surface; nearest
+    for ids, so masks keep integer ids)."""
     import cv2
 
     w = max(8, int(round(intrinsics.width * scale)))
     h = max(8, int(round(intrinsics.height * scale)))
     if (w, h) != (intrinsics.width, intrinsics.height):
         rgb_u8 = cv2.resize(rgb_u8, (w, h), interpolation=cv2.INTER_AREA)
-        depth_m = cv2.resize(depth_m, (w, h), interpolation=cv2.INTER_NEAREST)
+        depth_m = downscale_depth(depth_m, w, h)
         id_image = cv2.resize(id_image.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
         intrinsics = intrinsics.scaled(w, h)
     ids_t = torch.as_tensor(id_image.astype(np.int64))
@@ -67,6 +71,7 @@ def make_tracking_frame(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.nd
         sets=pixel_sets(ids_t, object_ids),
         object_ids=list(object_ids),
         lam=lam,
+        id_image=ids_t,
     )
 
 
@@ -79,6 +84,7 @@ class PhaseResult:
     nonfinite: bool = False
     last_render: RenderOutput | None = field(default=None, repr=False)
     time_ms: float = 0.0
+    exposure: tuple[float, float] = (0.0, 0.0)  # (log gain a, bias b) after the phase
 
 
 class Tracker:
@@ -87,22 +93,30 @@ class Tracker:
         self.render_settings = render_settings
 
     def _optimise(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, weights: Tensor,
-                  max_iters: int, tol: float | None, lr_decay: float = 1.0) -> PhaseResult:
+                  max_iters: int, tol: float | None, lr_decay: float = 1.0,
+                  exposure: tuple[float, float] = (0.0, 0.0)) -> PhaseResult:
         """Minimise ``sum_c weights[c] * L_c`` over the pose; record every L_c per iteration.
 
         weights: Tensor  # [1 + M] 1 for the components that drive the pose, 0 otherwise
+        exposure         # (a, b) to start from; optimised with the pose when tracking.exposure
         """
         t0 = time.perf_counter()
         T_start = T_start.to(torch.float64)
         # Translation and rotation as two tensors so each gets its own Adam learning rate.
         rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
         phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
-        optim = torch.optim.Adam([
+        groups = [
             {"params": [rho], "lr": self.cfg.lr_translation},
             {"params": [phi], "lr": self.cfg.lr_rotation},
-        ])
+        ]
+        expo = torch.tensor(exposure, dtype=torch.float32)
+        if self.cfg.exposure:
+            expo.requires_grad_(True)
+            groups.append({"params": [expo], "lr": EXPOSURE_LR})
+        optim = torch.optim.Adam(groups)
         history: list[np.ndarray] = []
         good_xi = torch.zeros(6, dtype=torch.float64)  # last pose whose loss was finite
+        good_expo = expo.detach().clone()
         last_render = None
         converged = nonfinite = False
         g = gmap
@@ -116,7 +130,8 @@ class Tracker:
             viewmat = (se3_exp(xi) @ T_start).to(torch.float32)
             out = render(*params, viewmat, frame.intrinsics, self.render_settings)
             depth_obs = torch.where(out.alpha.detach() > COVERED_ALPHA, frame.depth_m, torch.zeros_like(frame.depth_m))
-            comp = component_losses(out.color, out.depth, frame.rgb, depth_obs, frame.sets, frame.lam)
+            color = apply_exposure(out.color, expo[0], expo[1]) if self.cfg.exposure else out.color
+            comp = component_losses(color, out.depth, frame.rgb, depth_obs, frame.sets, frame.lam)
             history.append(comp.detach().double().numpy())
             last_render = out
             driving = comp[used]
@@ -127,10 +142,11 @@ class Tracker:
             if torch.isnan(driving).all():
                 break  # no pixel of the driving components: nothing to optimise on
             good_xi = xi.detach().clone()
+            good_expo = expo.detach().clone()
             loss = (torch.nan_to_num(comp, nan=0.0) * weights).sum()
             optim.zero_grad(set_to_none=True)
             loss.backward()
-            if not (bool(torch.isfinite(rho.grad).all()) and bool(torch.isfinite(phi.grad).all())):
+            if not all(bool(torch.isfinite(t.grad).all()) for g in groups for t in g["params"]):
                 nonfinite = True
                 break
             optim.step()
@@ -144,18 +160,33 @@ class Tracker:
                 break
         # A phase that ran out normally keeps its last step; one that hit a non-finite loss
         # falls back to the last pose with a finite loss.
-        final_xi = good_xi if (nonfinite or not history) else torch.cat([rho, phi]).detach()
+        fallback = nonfinite or not history
+        final_xi = good_xi if fallback else torch.cat([rho, phi]).detach()
+        final_expo = good_expo if fallback else expo.detach()
         T = se3_exp(final_xi) @ T_start
         losses = np.stack(history) if history else np.zeros((0, int(weights.numel())))
         return PhaseResult(T.detach(), it, losses, converged, nonfinite, last_render,
-                           (time.perf_counter() - t0) * 1e3)
+                           (time.perf_counter() - t0) * 1e3, (float(final_expo[0]), float(final_expo[1])))
 
-    def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame) -> tuple[PhaseResult, LossFlows]:
+    def background_loss(self, gmap: GaussianMap, T_w2c: Tensor, frame: TrackingFrame,
+                        exposure: tuple[float, float] = (0.0, 0.0)) -> float:
+        """The background loss L_B at one pose (no gradient): how well the map explains
+        the frame from there. NaN when no background pixel is usable."""
+        g = gmap
+        with torch.no_grad():
+            out = render(g.means, g.quats, g.log_scales, g.colors, g.opacity_logits, T_w2c.to(torch.float32),
+                         frame.intrinsics, self.render_settings)
+            depth_obs = torch.where(out.alpha > COVERED_ALPHA, frame.depth_m, torch.zeros_like(frame.depth_m))
+            color = apply_exposure(out.color, *exposure) if self.cfg.exposure else out.color
+            return float(component_losses(color, out.depth, frame.rgb, depth_obs, frame.sets, frame.lam)[0])
+
+    def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame,
+               exposure: tuple[float, float] = (0.0, 0.0)) -> tuple[PhaseResult, LossFlows]:
         """K iterations on the background loss; returns the phase and the loss flows."""
         n = 1 + len(frame.object_ids)
         weights = torch.zeros(n, dtype=torch.float32)
         weights[0] = 1.0
-        res = self._optimise(gmap, T_start, frame, weights, self.cfg.coarse_iters, tol=None)
+        res = self._optimise(gmap, T_start, frame, weights, self.cfg.coarse_iters, tol=None, exposure=exposure)
         flows = None
         if res.losses.shape[0] >= 2:
             flows = LossFlows(
@@ -164,8 +195,9 @@ class Tracker:
             )
         return res, flows
 
-    def fine(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, included_ids: set[int]) -> PhaseResult:
+    def fine(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, included_ids: set[int],
+             exposure: tuple[float, float] = (0.0, 0.0)) -> PhaseResult:
         """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``."""
         weights = torch.tensor([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
         return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters, tol=self.cfg.fine_tol,
-                              lr_decay=self.cfg.fine_lr_decay)
+                              lr_decay=self.cfg.fine_lr_decay, exposure=exposure)
