@@ -254,18 +254,21 @@ def test_mask_overlay_colours_objects_by_decision():
 
 def test_decisions_table_plot_and_status_content():
     nan = float("nan")
-    objs = [ObjectDecision(1, "person", 0.99951, True, True, 2, 3, [0.1, -0.2, 0.05, 0.0]),
-            ObjectDecision(2, "chair", 0.25, False, False, 0, 0, [0.01, 0.0, 0.0, 0.0]),
-            ObjectDecision(3, "box", nan, False, False, 0, 0, [])]
+    objs = [ObjectDecision(1, "person", 0.99951, True, True, 2, 3, [0.1, -0.2, 0.05, 0.0], 0.62, "flows+depth"),
+            ObjectDecision(2, "chair", 0.25, False, False, 0, 0, [0.01, 0.0, 0.0, 0.0], 0.031),
+            ObjectDecision(3, "box", nan, False, False, 0, 0, []),
+            ObjectDecision(4, "person", 0.1, True, True, 0, 3, [0.0, 0.0, 0.0, 0.0], 0.9, "depth")]
     history = RunHistory()
     history.ingest([(0.0, run_started(10)), (0.1, frame_event(0, objects=objs))])
     rec = history.frames[0]
     table = decisions_markdown(rec)
-    assert "| 1 | person | 0.9995 | dynamic | excluded | 3 |" in table
-    assert "| 2 | chair | 0.2500 | static | in use | — |" in table
-    assert "| 3 | box | — | unknown | in use | — |" in table
+    assert "| 1 | person | 0.9995 | 62 % | dynamic (flows+depth) | excluded | 3 |" in table
+    assert "| 2 | chair | 0.2500 | 3 % | static | in use | — |" in table
+    assert "| 3 | box | — | — | unknown | in use | — |" in table
+    # dynamic from the depth evidence alone, whatever the GMM said
+    assert "| 4 | person | 0.1000 | 90 % | dynamic (depth) | excluded | 3 |" in table
     data, series = loss_flow_plot(rec)
-    assert len(data) == len(series) == 4       # x, background, person, chair (the box has no flow)
+    assert len(data) == len(series) == 5       # x, background, person, chair, person 4 (the box has no flow)
     np.testing.assert_array_equal(data[0], [1, 2, 3, 4])
     np.testing.assert_allclose(data[2], objs[0].loss_flow, rtol=1e-6)
     assert "P=0.9995" in series[2]["label"] and "dynamic" in series[2]["label"]

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 from gassidy_core.errors import DatasetError
 
-__all__ = ["SUITES", "SUITE_NAMES", "Settings", "QUICK", "FULL", "Selection", "select", "slug"]
+__all__ = ["SUITES", "SUITE_NAMES", "Settings", "QUICK", "FULL", "REAL", "settings_for", "Selection", "select",
+           "slug"]
 
 SUITES: dict[str, tuple[str, ...]] = {
     "synthetic": ("synthetic/walking", "synthetic/moved_box", "synthetic/static"),
@@ -48,6 +49,17 @@ QUICK = Settings("quick", 30, ("data.width=160", "data.height=120", "tracking.re
 # for the synthetic scenes and every frame of a real one.
 FULL_SYNTHETIC_FRAMES = 120
 FULL = Settings("full", None, ("data.width=320", "data.height=240", "keyframes.max_gap=5"))
+# The real slices: every frame at each dataset's default config (configs/tum.yaml,
+# configs/bonn.yaml), --quick or not: they are short, and a real sequence at 160x120 says
+# little about what a user gets.
+REAL = Settings("real", None, ())
+
+
+def settings_for(suite: str, quick: bool) -> Settings:
+    """The settings a suite runs with."""
+    if suite == "real":
+        return REAL
+    return QUICK if quick else FULL
 
 
 def frames_for(settings: Settings, sequence: str) -> int | None:

@@ -20,7 +20,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from app.bench.suites import FULL, QUICK, SUITE_NAMES
+from app.bench.suites import QUICK, SUITE_NAMES, settings_for
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -36,7 +36,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--suite", choices=SUITE_NAMES, default="synthetic",
                    help="synthetic (walking, moved_box, static; + crowd in the full run), tum (Table I), "
-                        "bonn (Table II) or all (default: synthetic)")
+                        "bonn (Table II), all (those three), or real (the BONN crowd and TUM fr1/rpy slices "
+                        "in ../shared/data, every frame at the dataset's default config; point --data-root or "
+                        "GASSIDY_DATA there) (default: synthetic)")
     p.add_argument("--quick", action="store_true",
                    help=f"{QUICK.frames} frames per sequence at 160x120 ({', '.join(QUICK.overrides)}); "
                         "sized to finish the synthetic suite in under 10 minutes on 2 idle cores")
@@ -127,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     t_start = time.perf_counter()
     created = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    settings = QUICK if args.quick else FULL
+    settings = settings_for(args.suite, args.quick)
     # paths as the user gave them (the runs share this process's working directory), so the
     # report's command lines stay copy-pasteable from the checkout rather than naming /home/...
     out = Path(args.out).expanduser()

@@ -127,18 +127,23 @@ class ObjectRecord:
     static_streak: int
     frames_until_return: int
     loss_flow: np.ndarray     # [K-1] float32
+    depth_conflict: float = float("nan")  # share of its pixels off the map's depth; NaN: map not there
+    dynamic_by: str = ""      # "flows", "depth", "flows+depth"; "" when static
 
     @classmethod
     def from_decision(cls, d: ObjectDecision) -> ObjectRecord:
         return cls(int(d.id), str(d.class_name), float(d.p_dynamic), bool(d.dynamic_now), bool(d.excluded),
-                   int(d.static_streak), int(d.frames_until_return), np.asarray(d.loss_flow, np.float32))
+                   int(d.static_streak), int(d.frames_until_return), np.asarray(d.loss_flow, np.float32),
+                   float(d.depth_conflict), str(d.dynamic_by))
 
     @property
     def decision(self) -> str:
         """This frame's decision in words."""
-        if not math.isfinite(self.p_dynamic):
+        if self.dynamic_now:
+            return f"dynamic ({self.dynamic_by})" if self.dynamic_by else "dynamic"
+        if not math.isfinite(self.p_dynamic) and not math.isfinite(self.depth_conflict):
             return "unknown"
-        return "dynamic" if self.dynamic_now else "static"
+        return "static"
 
     @property
     def state(self) -> str:

@@ -31,9 +31,11 @@ def decision_rgb(obj: ObjectRecord) -> tuple[int, int, int]:
     """The overlay colour of an object: its lifecycle state first, then this frame's decision."""
     if obj.excluded:
         return _EXCLUDED
-    if not math.isfinite(obj.p_dynamic):
+    if obj.dynamic_now:
+        return _DYNAMIC
+    if not math.isfinite(obj.p_dynamic) and not math.isfinite(obj.depth_conflict):
         return _UNKNOWN
-    return _DYNAMIC if obj.dynamic_now else _STATIC
+    return _STATIC
 
 
 def object_stroke(object_id: int) -> str:
@@ -77,10 +79,11 @@ def decisions_markdown(rec: FrameRecord | None) -> str:
             + (" · keyframe" if rec.keyframe else ""))
     if not rec.objects:
         return head + "\n\n_no objects in this frame_"
-    rows = ["| id | class | P(dyn) | decision | state | back in |", "|---:|---|---:|---|---|---:|"]
+    rows = ["| id | class | P(dyn) | depth off | decision | state | back in |", "|---:|---|---:|---:|---|---|---:|"]
     for o in rec.objects:
         back = str(o.frames_until_return) if o.excluded else "—"
-        rows.append(f"| {o.id} | {o.class_name} | {_p(o.p_dynamic)} | {o.decision} | {o.state} | {back} |")
+        off = "—" if not math.isfinite(o.depth_conflict) else f"{100 * o.depth_conflict:.0f} %"
+        rows.append(f"| {o.id} | {o.class_name} | {_p(o.p_dynamic)} | {off} | {o.decision} | {o.state} | {back} |")
     changed = f"\n\nchanged from this frame: `{'`, `'.join(rec.params_changed)}`" if rec.params_changed else ""
     return head + "\n\n" + "\n".join(rows) + changed
 

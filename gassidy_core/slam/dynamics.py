@@ -291,6 +291,34 @@ def classify(
     return decision(2, (aic1, aic2), static, p)
 
 
+#: Rendered opacity a pixel needs before the map's depth there counts as evidence.
+CONFLICT_MIN_ALPHA = 0.95
+
+
+def depth_conflicts(rendered_depth, rendered_alpha, observed_depth, id_image, object_ids: Iterable[int],
+                    margin_m: float, min_pixels: int = 20) -> dict[int, float]:
+    """Per object: the share of its pixels where the observed depth and the map's depth
+    (rendered at the tracked pose) differ by more than ``margin_m``, among its pixels with
+    valid observed depth where the map is opaque. NaN when fewer than ``min_pixels`` such
+    pixels exist (the map has not seen there: no evidence either way).
+
+    A static object agrees with the map wherever the map has seen it; an object that moved
+    stands in front of the background the map has there (or the map still holds it where
+    it was). All images [H, W] at one resolution (numpy or torch)."""
+    rd = np.asarray(rendered_depth, dtype=np.float64)
+    ra = np.asarray(rendered_alpha, dtype=np.float64)
+    od = np.nan_to_num(np.asarray(observed_depth, dtype=np.float64), nan=0.0)
+    ids = np.asarray(id_image)
+    usable = (od > 0) & (ra > CONFLICT_MIN_ALPHA) & (rd > 0)
+    disagree = np.abs(od - rd) > margin_m
+    out: dict[int, float] = {}
+    for oid in object_ids:
+        sel = usable & (ids == int(oid))
+        n = int(sel.sum())
+        out[int(oid)] = float(disagree[sel].sum()) / n if n >= min_pixels else float("nan")
+    return out
+
+
 @dataclass(frozen=True)
 class ObjectState:
     """One object's row in the lifecycle table.

@@ -61,6 +61,8 @@ class ObjectDecision:
     static_streak: int        # consecutive static classifications while excluded
     frames_until_return: int  # static frames still needed before it is used again (0 = in use)
     loss_flow: list[float]    # [K-1] dL_k = L_{k+1} - L_k over the coarse iterations
+    depth_conflict: float = float("nan")  # share of its pixels off the map's depth (NaN: map not there)
+    dynamic_by: str = ""      # what made it dynamic this frame: "flows", "depth", "flows+depth"; "" = static
 
 
 @dataclass

@@ -35,7 +35,7 @@ from gassidy_core.config import LossConfig, MappingConfig
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import backproject_depth, se3_inverse
 from gassidy_core.render import RenderSettings, render_map
-from gassidy_core.slam.losses import isotropic_scale_regulariser, masked_loss
+from gassidy_core.slam.losses import apply_exposure, isotropic_scale_regulariser, masked_loss
 
 # The paper's seeding factors (32 / 128 on TUM) are for 640x480 frames; at another
 # processing resolution the same number of Gaussians is seeded (see seed_gaussians).
@@ -43,6 +43,10 @@ REFERENCE_PIXELS = 640 * 480
 
 # A pixel is "explained" by the map when it renders opaque and at the right depth.
 EXPLAINED_ALPHA = 0.95
+# Free-space carving compares a Gaussian with the nearest observed depth in this window.
+CARVE_WINDOW = 5
+# Seeded sigma as a fraction of the grid spacing (0.5 left visible gaps between splats).
+SEED_SIGMA_SPACING = 0.6
 EXPLAINED_DEPTH_FRAC = 0.05
 
 
@@ -58,6 +62,7 @@ class Keyframe:
     T_w2c: Tensor               # [4, 4] float32, fixed
     lam: float
     excluded_ids: set[int] = field(default_factory=set)  # excluded when it was taken
+    exposure: tuple[float, float] = (0.0, 0.0)  # (log gain, bias) tracking found for it
 
 
 @dataclass
@@ -68,6 +73,7 @@ class MappingStats:
     iterations: int = 0
     final_loss: float = float("nan")
     time_ms: float = 0.0
+    n_carved: int = 0           # seen through by the keyframe (carve_free_space)
 
 
 class Mapper:
@@ -83,29 +89,40 @@ class Mapper:
     # ------------------------------------------------------------------ seeding
 
     def seed_gaussians(self, kf: Keyframe, factor: int, candidates: Tensor) -> GaussianMap:
-        """Gaussians at a random 1/``factor`` of the candidate pixels (at least one), with
+        """Gaussians at about 1/``factor`` of the candidate pixels (at least one), with
         ``factor`` meant for a 640x480 frame: at a smaller processing resolution the
         effective factor shrinks with the pixel count, so the map gets the paper's density.
+
+        The pixels lie on a grid of step ``sqrt(factor)`` with a random offset per keyframe:
+        random picks leave gaps and clumps that a short fit cannot close (seen on TUM fr1 as
+        black speckles in the render of the seeding frame itself); a grid covers evenly.
 
         candidates: Tensor  # [H, W] bool
         """
         intr = self.intrinsics
         factor = max(1, int(round(factor * intr.width * intr.height / REFERENCE_PIXELS)))
-        idx = candidates.reshape(-1).nonzero().squeeze(1)
-        if idx.numel() == 0:
+        h, w = candidates.shape
+        if not bool(candidates.any()):
             return GaussianMap.empty()
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + kf.index)
-        n = max(1, idx.numel() // factor)
-        pick = idx[torch.randperm(idx.numel(), generator=g)[:n]]
+        step = max(1, int(round(np.sqrt(factor))))
+        oy, ox = (int(v) for v in torch.randint(step, (2,), generator=g))
+        on_grid = torch.zeros(h, w, dtype=torch.bool)
+        on_grid[oy::step, ox::step] = True
+        idx = (candidates & on_grid).reshape(-1).nonzero().squeeze(1)
+        if idx.numel() == 0:  # a region smaller than the grid step: one pixel of it
+            all_idx = candidates.reshape(-1).nonzero().squeeze(1)
+            idx = all_idx[torch.randint(all_idx.numel(), (1,), generator=g)]
+        pick = idx
         points_cam, _ = backproject_depth(kf.depth_m, intr)
         pts_cam = points_cam[pick]
         c2w = se3_inverse(kf.T_w2c.to(torch.float64)).to(torch.float32)
         pts = pts_cam @ c2w[:3, :3].T + c2w[:3, 3]
         colors = kf.rgb.reshape(-1, 3)[pick]
-        # One Gaussian per `factor` pixels: its footprint should span about sqrt(factor)
-        # pixels at its depth, i.e. sqrt(factor) * z / f metres (half of it as sigma).
+        # Neighbours lie ``step`` pixels apart, i.e. step * z / f metres at their depth;
+        # sigma = SEED_SIGMA_SPACING of that spacing closes the gaps between them.
         z = pts_cam[:, 2]
-        scales = 0.5 * np.sqrt(factor) * z / intr.fx
+        scales = SEED_SIGMA_SPACING * step * z / intr.fx
         return GaussianMap.from_points(pts, colors, scales, kf.id_image.reshape(-1)[pick], keyframe_id=kf.index)
 
     @staticmethod
@@ -155,11 +172,12 @@ class Mapper:
             kf = newest if (it % 2 == 0 or len(keyframes) == 1) else keyframes[
                 int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
             out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
+            color = apply_exposure(out.color, *kf.exposure)
             if only_id is not None:
                 ids, excl = (kf.id_image == only_id).to(torch.int64), {0}
             else:
                 ids, excl = kf.id_image, excluded_now | kf.excluded_ids
-            loss = masked_loss(out.color, out.depth, kf.rgb, kf.depth_m, kf.lam, ids, exclude_ids=excl)
+            loss = masked_loss(color, out.depth, kf.rgb, kf.depth_m, kf.lam, ids, exclude_ids=excl)
             loss = loss + c.scale_reg * isotropic_scale_regulariser(gmap.log_scales)
             if not torch.isfinite(loss):
                 break  # keep the last finite state; the next keyframe tries again
@@ -217,6 +235,7 @@ class Mapper:
         """Prune excluded objects, add new Gaussians, optimise the window (SPEC §5)."""
         t0 = time.perf_counter()
         n_dyn = gmap.prune(gmap.select_objects(excluded_now)) if excluded_now else 0
+        n_carved = self.carve_free_space(gmap, kf)
         # SPEC §5: Gaussians from the keyframe's valid, non-dynamic pixels (1 in
         # downsample_keyframe); plus, where the map does not explain the view yet (new or
         # disoccluded surface), the first frame's density, so such regions are covered.
@@ -234,7 +253,41 @@ class Mapper:
         if self.cfg.reseed_excluded and excluded_now:
             n_new += self._seed_probation(gmap, kf, excluded_now)
         pruned = self._prune_transparent(gmap, protect=gmap.select_objects(excluded_now))
-        return MappingStats(n_new, n_dyn, pruned, self.cfg.iters, loss, (time.perf_counter() - t0) * 1e3)
+        return MappingStats(n_new, n_dyn, pruned, self.cfg.iters, loss, (time.perf_counter() - t0) * 1e3, n_carved)
+
+    def carve_free_space(self, gmap: GaussianMap, kf: Keyframe) -> int:
+        """Remove the Gaussians this keyframe sees through (free-space carving, as
+        volumetric fusion does): a Gaussian whose mean projects into the view with camera
+        depth more than ``carve_margin_m`` in front of *every* observed depth in the
+        ``CARVE_WINDOW`` x ``CARVE_WINDOW`` pixels around it. The sensor measured a surface
+        behind it, so nothing is there any more: a person who walked on, under any id.
+        Taking the nearest depth of the window spares Gaussians on a foreground edge that
+        project onto the background next to it; any hole in the window spares the Gaussian
+        (no evidence). Returns the number removed."""
+        margin = float(self.cfg.carve_margin_m)
+        if margin <= 0 or not len(gmap):
+            return 0
+        h, w = kf.depth_m.shape
+        d = torch.where(kf.depth_m > 0, kf.depth_m, torch.zeros_like(kf.depth_m))
+        # Nearest observed depth around each pixel, 0 where any pixel of the window is a hole.
+        big = torch.where(d > 0, d, torch.full_like(d, float("inf")))
+        pad = CARVE_WINDOW // 2
+        nearest = -torch.nn.functional.max_pool2d(-big[None, None], CARVE_WINDOW, stride=1, padding=pad)[0, 0]
+        has_hole = torch.nn.functional.max_pool2d((d <= 0).float()[None, None], CARVE_WINDOW, stride=1,
+                                                  padding=pad)[0, 0] > 0
+        nearest = torch.where(has_hole | ~torch.isfinite(nearest), torch.zeros_like(nearest), nearest)
+        T = kf.T_w2c.to(gmap.means.dtype)
+        p = gmap.means @ T[:3, :3].T + T[:3, 3]
+        z = p[:, 2]
+        intr = self.intrinsics
+        front = z > 1e-3
+        u = torch.round(intr.fx * p[:, 0] / z.clamp(min=1e-3) + intr.cx).long()
+        v = torch.round(intr.fy * p[:, 1] / z.clamp(min=1e-3) + intr.cy).long()
+        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        obs = torch.zeros_like(z)
+        obs[inside] = nearest[v[inside], u[inside]]
+        seen_through = inside & (obs > 0) & (z < obs - margin)
+        return gmap.prune(seen_through) if bool(seen_through.any()) else 0
 
     def _prune_transparent(self, gmap: GaussianMap, protect: Tensor | None = None) -> int:
         if not len(gmap):

@@ -38,8 +38,8 @@ from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.events import FrameProcessed
 
 __all__ = [
-    "IMAGE_EVERY", "ImageScores", "ImageMetrics", "DecisionMetrics", "StageTimes", "RunMetrics",
-    "static_pixel_mask", "trajectory_metrics", "as_eval_trajectory", "lpips_unavailable_reason",
+    "IMAGE_EVERY", "ImageScores", "ImageMetrics", "DecisionMetrics", "ExclusionByClass", "StageTimes", "RunMetrics",
+    "static_pixel_mask", "ghost_fraction", "trajectory_metrics", "as_eval_trajectory", "lpips_unavailable_reason",
 ]
 
 IMAGE_EVERY = 5  # frames between image-quality evaluations (SPEC §7)
@@ -135,6 +135,31 @@ class ImageScores:
     lpips: float | None
     static_from: str          # "labels" or "excluded": how the static pixels were chosen
     static_fraction: float    # share of the pixels that count as static
+    psnr_static_depth_db: float | None = None  # static pixels with valid observed depth
+    ghost_fraction: float | None = None  # see ghost_fraction(); None without depth or render depth
+
+
+#: Rendered depth this far in front of the observed surface is a ghost (metres).
+GHOST_MARGIN_M = 0.3
+#: Rendered opacity below which a pixel shows no map and cannot be a ghost.
+GHOST_MIN_ALPHA = 0.5
+
+
+def ghost_fraction(rendered_depth: np.ndarray, rendered_alpha: np.ndarray, observed_depth: np.ndarray,
+                   object_pixels: np.ndarray) -> float | None:
+    """Share of the static pixels (no object's mask, valid observed depth) whose rendered
+    depth lies more than ``GHOST_MARGIN_M`` in front of the observed depth: the map draws
+    something there that the sensor sees through, e.g. a person who has walked on.
+
+    All arrays [H, W] at one resolution; None when no pixel is static."""
+    obs = np.nan_to_num(np.asarray(observed_depth, dtype=np.float64), nan=0.0)
+    static = (obs > 0) & ~np.asarray(object_pixels, dtype=bool)
+    n = int(static.sum())
+    if n == 0:
+        return None
+    rd = np.asarray(rendered_depth, dtype=np.float64)
+    ghost = static & (np.asarray(rendered_alpha) > GHOST_MIN_ALPHA) & (rd > 0) & (rd < obs - GHOST_MARGIN_M)
+    return float(ghost.sum()) / n
 
 
 class ImageMetrics:
@@ -152,9 +177,12 @@ class ImageMetrics:
         return frame_index % self.every == 0
 
     def add(self, frame_index: int, rendered, observed, static_mask: np.ndarray | None = None,
-            static_from: str = "excluded") -> ImageScores:
+            static_from: str = "excluded", valid_depth: np.ndarray | None = None,
+            ghosts: float | None = None) -> ImageScores:
         """Score one frame. rendered: [H, W, 3] float in [0, 1] (numpy or torch) or uint8;
-        observed: the input [H, W, 3] (uint8); static_mask: bool [H, W] or None (= all)."""
+        observed: the input [H, W, 3] (uint8); static_mask: bool [H, W] or None (= all);
+        valid_depth: bool [H, W] where the input has depth (None: not scored); ghosts: the
+        frame's :func:`ghost_fraction`, recorded as given."""
         if hasattr(rendered, "detach"):
             rendered = rendered.detach().cpu().numpy()
         rendered = np.asarray(rendered)
@@ -165,6 +193,12 @@ class ImageMetrics:
         if static_mask is not None and static_mask.shape != (h, w):
             static_mask = cv2.resize(static_mask.astype(np.uint8), (w, h),
                                      interpolation=cv2.INTER_NEAREST).astype(bool)
+        if valid_depth is not None and valid_depth.shape != (h, w):
+            valid_depth = cv2.resize(valid_depth.astype(np.uint8), (w, h),
+                                     interpolation=cv2.INTER_NEAREST).astype(bool)
+        static_depth = None
+        if valid_depth is not None:
+            static_depth = valid_depth if static_mask is None else (valid_depth & static_mask)
         lp = None
         if self._lpips_note is None:
             lp = lpips_or_none(rendered, observed)
@@ -179,6 +213,8 @@ class ImageMetrics:
             lpips=lp,
             static_from=static_from,
             static_fraction=float(static_mask.mean()) if static_mask is not None else 1.0,
+            psnr_static_depth_db=psnr(rendered, observed, static_depth) if static_depth is not None else None,
+            ghost_fraction=ghosts,
         )
         self.rows.append(row)
         return row
@@ -194,6 +230,9 @@ class ImageMetrics:
             "ssim_static": _mean(r.ssim_static for r in rows),
             "lpips": _mean(r.lpips for r in rows),
             "lpips_note": self._lpips_note if rows else None,
+            "psnr_static_depth_db": _mean(r.psnr_static_depth_db for r in rows),
+            "ghost_fraction": _mean(r.ghost_fraction for r in rows),
+            "ghost_fraction_max": max((r.ghost_fraction for r in rows if r.ghost_fraction is not None), default=None),
             "per_frame": [asdict(r) for r in rows],
         }
 
@@ -247,6 +286,53 @@ class DecisionMetrics:
         }
 
 
+class ExclusionByClass:
+    """How often the objects of each class were excluded, without any labels (real data).
+
+    Per class: ``pairs`` (frame, object) pairs in view and how many were ``excluded``;
+    the same from each object's third frame in view on (``pairs_settled`` /
+    ``excluded_settled``: the lifecycle needs a frame or two to decide); ``ids``, the
+    distinct instance ids of the class (id churn: compare with the real count); and
+    ``dynamic_by`` ({"flows": n, "depth": n, "flows+depth": n}), what made them dynamic."""
+
+    SETTLE_FRAMES = 2  # frames in view before an object's pairs count as settled
+
+    def __init__(self) -> None:
+        self._frames_in_view: dict[int, int] = {}
+        self._classes: dict[str, dict[str, Any]] = {}
+
+    def add(self, objects: Iterable) -> None:
+        for o in objects:
+            oid = int(o.id)
+            k = self._frames_in_view.get(oid, 0)
+            self._frames_in_view[oid] = k + 1
+            c = self._classes.setdefault(str(o.class_name), {
+                "pairs": 0, "excluded": 0, "pairs_settled": 0, "excluded_settled": 0, "ids": set(), "dynamic_by": {}})
+            c["pairs"] += 1
+            c["excluded"] += int(bool(o.excluded))
+            c["ids"].add(oid)
+            if k >= self.SETTLE_FRAMES:
+                c["pairs_settled"] += 1
+                c["excluded_settled"] += int(bool(o.excluded))
+            by = getattr(o, "dynamic_by", "")
+            if by:
+                c["dynamic_by"][by] = c["dynamic_by"].get(by, 0) + 1
+
+    def summary(self) -> dict[str, Any]:
+        out = {}
+        for name, c in sorted(self._classes.items()):
+            out[name] = {
+                "pairs": c["pairs"], "excluded": c["excluded"],
+                "share_excluded": c["excluded"] / c["pairs"] if c["pairs"] else None,
+                "pairs_settled": c["pairs_settled"], "excluded_settled": c["excluded_settled"],
+                "share_excluded_settled": c["excluded_settled"] / c["pairs_settled"] if c["pairs_settled"] else None,
+                "ids": len(c["ids"]),
+                "ids_in_view_3_frames": sum(1 for i in c["ids"] if self._frames_in_view[i] >= 3),
+                "dynamic_by": dict(sorted(c["dynamic_by"].items())),
+            }
+        return out
+
+
 # ----------------------------------------------------------------------------- speed
 
 
@@ -284,6 +370,7 @@ class RunMetrics:
         self.info = dict(info or {})
         self.images = ImageMetrics(every, use_lpips)
         self.decisions = DecisionMetrics()
+        self.exclusion = ExclusionByClass()
         self.stages = StageTimes()
         self.timestamps: list[float] = []
         self.poses_c2w: list[np.ndarray] = []
@@ -306,16 +393,23 @@ class RunMetrics:
         for flag in event.flags:
             self.flag_counts[flag] = self.flag_counts.get(flag, 0) + 1
         self.decisions.add(event.frame, frame.stem, event.objects, labels)
+        self.exclusion.add(event.objects)
         if render_view is None or not self.images.due(event.frame):
             return None
         if labels is not None:
             dynamic, source = labels.moving & labels.present, "labels"
         else:
             dynamic, source = {o.id for o in event.objects if o.excluded}, "excluded"
-        rendered = render_view(event.pose_c2w).color
+        out = render_view(event.pose_c2w)
+        rendered = out.color
         h, w = rendered.shape[:2]
         mask = static_pixel_mask((int(h), int(w)), instances, dynamic)
-        return self.images.add(event.frame, rendered, frame.rgb, mask, source)
+        depth = np.nan_to_num(np.asarray(frame.depth_m, dtype=np.float32), nan=0.0)
+        if depth.shape != (h, w):
+            depth = cv2.resize(depth, (int(w), int(h)), interpolation=cv2.INTER_NEAREST)
+        objects = ~static_pixel_mask((int(h), int(w)), instances, {int(i.id) for i in instances or ()})
+        ghosts = ghost_fraction(out.depth.detach().cpu().numpy(), out.alpha.detach().cpu().numpy(), depth, objects)
+        return self.images.add(event.frame, rendered, frame.rgb, mask, source, valid_depth=depth > 0, ghosts=ghosts)
 
     def summary(self, wall_s: float) -> dict[str, Any]:
         """The metrics.json ``metrics`` object. ``wall_s``: seconds the frame loop took."""
@@ -328,6 +422,7 @@ class RunMetrics:
             "images": self.images.summary(),
             "decisions": decisions,
             "decisions_note": None if decisions is not None else "no processed frame has ground-truth motion labels",
+            "exclusion_by_class": self.exclusion.summary(),
             "flags": dict(self.flag_counts),
             "speed": {
                 "fps": n / wall_s if wall_s > 0 and n else None,

@@ -80,6 +80,7 @@ DECISION_KEYS = (
 #: The keys of every object in a line's ``objects`` list, in file order.
 OBJECT_KEYS = (
     "id", "class", "p_dynamic", "dynamic_now", "excluded", "loss_flow", "static_streak", "frames_until_return",
+    "depth_conflict", "dynamic_by",
 )  # fmt: skip
 
 TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
@@ -95,6 +96,8 @@ def _object_record(obj: ObjectDecision) -> dict[str, Any]:
         "loss_flow": [float(v) for v in obj.loss_flow],
         "static_streak": int(obj.static_streak),
         "frames_until_return": int(obj.frames_until_return),
+        "depth_conflict": float(obj.depth_conflict),
+        "dynamic_by": str(obj.dynamic_by),
     }
 
 
