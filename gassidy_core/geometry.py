@@ -310,6 +310,26 @@ def se3_log(T: Tensor) -> Tensor:
     return torch.cat([rho, phi], -1)
 
 
+def nearest_rigid(T: Tensor) -> Tensor:
+    """``T`` with its 3x3 block replaced by the nearest rotation (the polar factor, via
+    SVD; a reflection is flipped to a rotation); the translation column is kept.
+
+    Products of poses drift off SO(3) in floating point, and :func:`se3_inverse` (a
+    transpose) then amplifies the drift every time a pose is derived from the last two,
+    as a constant-velocity guess does: measured ~2.4x per frame, from 1e-16 to 0.17 of
+    R R^T - I in 42 frames of TUM fr1/rpy, when tracking ran away.
+
+    T: Tensor  # [..., 4, 4]
+    """
+    R = T[..., :3, :3]
+    U, _, Vh = torch.linalg.svd(R)
+    d = torch.linalg.det(U @ Vh)
+    D = torch.ones_like(T[..., 0, :3])
+    D[..., 2] = torch.sign(d)
+    R_rigid = (U * D[..., None, :]) @ Vh
+    return _compose(R_rigid, T[..., :3, 3])
+
+
 def se3_inverse(T: Tensor) -> Tensor:
     """Inverse of a rigid transform without a general matrix inverse.
 

@@ -274,3 +274,36 @@ def test_gaussian_covariances_match_scipy_rotation_and_scales() -> None:
                      for R, s in zip(Rotation.from_quat(q_xyzw).as_matrix(), log_s)])
     got = gaussian_covariances(quats, torch.as_tensor(log_s)).numpy()
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_nearest_rigid_is_the_polar_factor_and_stops_drift():
+    """Against scipy's polar decomposition; and the fix for products of poses drifting off
+    SO(3): the constant-velocity recursion T_{k+1} = T_k inv(T_{k-1}) T_k with a transpose
+    inverse blows a 1e-9 error up, with nearest_rigid after each step it stays at rounding."""
+    import scipy.linalg
+
+    from gassidy_core.geometry import nearest_rigid
+
+    gen = torch.Generator().manual_seed(0)
+    T = se3_exp(0.3 * torch.randn(6, generator=gen, dtype=torch.float64))
+    noisy = T.clone()
+    noisy[:3, :3] += 1e-3 * torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    fixed = nearest_rigid(noisy)
+    polar, _ = scipy.linalg.polar(noisy[:3, :3].numpy())
+    np.testing.assert_allclose(fixed[:3, :3].numpy(), polar, atol=1e-12)
+    np.testing.assert_array_equal(fixed[:3, 3].numpy(), noisy[:3, 3].numpy())
+    assert float(torch.linalg.det(fixed[:3, :3])) == pytest.approx(1.0, abs=1e-12)
+
+    def run(project: bool) -> float:
+        step = se3_exp(torch.tensor([0.01, 0.0, 0.005, 0.02, -0.01, 0.03], dtype=torch.float64))
+        prev, cur = torch.eye(4, dtype=torch.float64), step.clone()
+        cur[:3, :3] *= 1 + 1e-9            # a rounding-level error
+        for _ in range(40):
+            prev, cur = cur, cur @ se3_inverse(prev) @ cur
+            if project:
+                cur = nearest_rigid(cur)
+        R = cur[:3, :3]
+        return float((R @ R.T - torch.eye(3, dtype=torch.float64)).abs().max())
+
+    assert not run(project=False) < 1e-3     # grown by orders of magnitude (or overflowed to NaN)
+    assert run(project=True) < 1e-12

@@ -5,10 +5,12 @@ than the camera. http://www.ipb.uni-bonn.de/data/rgbd-dynamic-dataset/
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from gassidy_core.camera import Intrinsics
 from gassidy_core.data.base import Trajectory
 from gassidy_core.data.tum import TUMDataset
+from gassidy_core.geometry import nearest_rigid
 
 BONN_DOWNLOAD_URL = "http://www.ipb.uni-bonn.de/data/rgbd-dynamic-dataset/"
 
@@ -35,26 +37,12 @@ T_M = np.array([[1.0157, 0.1828, -0.2389, 0.0113],
                 [0.0, 0.0, 0.0, 1.0]])
 
 
-def _rigid_part(T: np.ndarray) -> np.ndarray:
-    """T with its 3x3 block replaced by the nearest rotation (polar factor, via SVD).
-
-    The published T_m's 3x3 block is a rotation times ~1.0593 (singular values 1.05935,
-    1.05929, 1.05924): the original code multiplies it in as it stands, which is fine for
-    mapping a model but does not give a rigid pose. Since T_ros and T_gt are orthogonal,
-    projecting T_m first equals projecting the original product's rotation block, and the
-    translation column is unchanged either way.
-    """
-    u, _, vt = np.linalg.svd(T[:3, :3])
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        u[:, -1] *= -1
-        r = u @ vt
-    out = T.copy()
-    out[:3, :3] = r
-    return out
-
-
-T_M_RIGID = _rigid_part(T_M)
+# The published T_m's 3x3 block is a rotation times ~1.0593 (singular values 1.05935,
+# 1.05929, 1.05924): the original code multiplies it in as it stands, which is fine for
+# mapping a model but does not give a rigid pose. Since T_ros and T_gt are orthogonal,
+# projecting T_m first equals projecting the original product's rotation block, and the
+# translation column is unchanged either way.
+T_M_RIGID = nearest_rigid(torch.as_tensor(T_M)).numpy()
 
 
 def marker_to_camera(poses_gt: np.ndarray) -> np.ndarray:

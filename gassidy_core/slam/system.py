@@ -26,7 +26,7 @@ from gassidy_core.camera import Intrinsics
 from gassidy_core.config import GassidyConfig
 from gassidy_core.data.frame import Frame
 from gassidy_core.gaussians import GaussianMap
-from gassidy_core.geometry import gaussian_covariances, se3_inverse, se3_log
+from gassidy_core.geometry import gaussian_covariances, nearest_rigid, se3_inverse, se3_log
 from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify, depth_conflicts
@@ -357,6 +357,7 @@ class SlamSystem:
                 flags.append("tracking_not_converged")
             last_render = fine.last_render or coarse.last_render
 
+        T = nearest_rigid(T.to(torch.float64))
         pose_c2w = se3_inverse(T).numpy()
         self.poses_c2w.append(pose_c2w)
         self._previous = observed if (observed is not None and not (no_map and not first)) else None
