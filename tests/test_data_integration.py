@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from gassidy_core.data.prefetch import Prefetcher
+from gassidy_core.data.resize import downscale_depth
 from gassidy_core.data.registry import open_dataset
 from gassidy_core.data.synthetic import TUM_FR3_INTRINSICS, generate_sequence
 from gassidy_core.errors import SegmentationError
@@ -87,7 +88,9 @@ def test_stride_start_and_processing_resolution(written):
         assert f.rgb.shape == (60, 80, 3) and f.depth_m.shape == (60, 80)
         assert f.intrinsics == k
         np.testing.assert_array_equal(f.rgb, cv2.resize(m.rgb, (80, 60), interpolation=cv2.INTER_AREA))
-        np.testing.assert_array_equal(f.depth_m, cv2.resize(m.depth_m, (80, 60), interpolation=cv2.INTER_NEAREST))
+        # depth: block means at the colour's pixel centres (tests/test_real_data_parts.py holds
+        # downscale_depth to a naive loop)
+        np.testing.assert_array_equal(f.depth_m, downscale_depth(m.depth_m, 80, 60))
         np.testing.assert_allclose(f.gt_pose_c2w, m.gt_pose_c2w, rtol=0, atol=1e-6)
         got = resizing.segment(f)
         ids_small = cv2.resize(m.extras["instance_ids"], (80, 60), interpolation=cv2.INTER_NEAREST)

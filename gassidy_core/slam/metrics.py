@@ -408,7 +408,9 @@ class RunMetrics:
         if depth.shape != (h, w):
             depth = cv2.resize(depth, (int(w), int(h)), interpolation=cv2.INTER_NEAREST)
         objects = ~static_pixel_mask((int(h), int(w)), instances, {int(i.id) for i in instances or ()})
-        ghosts = ghost_fraction(out.depth.detach().cpu().numpy(), out.alpha.detach().cpu().numpy(), depth, objects)
+        # a render without depth (a colour-only stand-in) has no ghost share to report
+        ghosts = ghost_fraction(out.depth.detach().cpu().numpy(), out.alpha.detach().cpu().numpy(), depth, objects) \
+            if getattr(out, "depth", None) is not None and getattr(out, "alpha", None) is not None else None
         return self.images.add(event.frame, rendered, frame.rgb, mask, source, valid_depth=depth > 0, ghosts=ghosts)
 
     def summary(self, wall_s: float) -> dict[str, Any]:

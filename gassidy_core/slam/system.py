@@ -302,7 +302,14 @@ class SlamSystem:
             timing["mapping"] = (time.perf_counter() - t0) * 1e3
             last_render = self.render_view(se3_inverse(T).numpy())
         elif not no_map:
-            T_init = self._initial_pose()
+            # With objects to judge, the coarse phase starts from the previous pose, as the
+            # paper's: its loss flows are the evidence, and from a constant-velocity guess the
+            # background is already near its minimum, its flow flat, and an object's noise
+            # looks dynamic after normalisation (measured: a stopped synthetic box re-excluded
+            # in 5 of 14 frames); the guess is then offered to the fine phase. With none, the
+            # coarse phase starts from the guess (fr1/rpy: 2.46 against 5.11 cm at 72 frames).
+            T_guess = self._initial_pose()
+            T_init = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64)) if present else T_guess
             scale = cfg.tracking.resolution_scale
             expo_init = self.exposure
             excluded_before = self.lifecycle.excluded_ids() if dynamic else set()
@@ -329,12 +336,17 @@ class SlamSystem:
             if excluded != excluded_before:  # newly excluded objects may leave ghosts too
                 tf = make_tracking_frame(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
                                          present, self.intrinsics, lam, scale)
+            T_fine = coarse.T_w2c
+            if cfg.tracking.constant_velocity and not torch.equal(T_guess, T_init) and \
+                    self.tracker.background_loss(self.gaussians, T_guess, tf, coarse.exposure) < \
+                    self.tracker.background_loss(self.gaussians, coarse.T_w2c, tf, coarse.exposure):
+                T_fine = T_guess
             if cfg.tracking.fine_solver == "gauss_newton":
-                fine = self._fine_gauss_newton(tf, coarse.T_w2c, coarse.exposure, set(present) - excluded)
+                fine = self._fine_gauss_newton(tf, T_fine, coarse.exposure, set(present) - excluded)
                 if not fine.converged:
                     flags.append("gauss_newton_rejected")
             else:
-                fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, set(present) - excluded, coarse.exposure)
+                fine = self.tracker.fine(self.gaussians, T_fine, tf, set(present) - excluded, coarse.exposure)
             timing["fine"] = fine.time_ms
             T = fine.T_w2c
             T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))

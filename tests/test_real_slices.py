@@ -1,0 +1,75 @@
+"""End to end on the real slices in ../shared/data, at each dataset's default config, on
+short windows (skipped with the reason when ../shared is absent).
+
+- TUM fr1/rpy (static office, fast rotation): the tracker alone; nothing moves, so any
+  error is the tracker's, the map's or the loader's.
+- BONN crowd (people walking close to a hand-held Kinect), masks from the shared
+  YOLOv8n-seg through LiteRT: the people are excluded, and metrics.json carries the
+  exclusion by class and the ghost share.
+
+Tolerances are the figures measured at the time of writing with some room (README "Real
+data"), so a regression in tracking, mapping or the decision fails them.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+RPY = SHARED / "data" / "rgbd_dataset_freiburg1_rpy"
+CROWD = SHARED / "data" / "rgbd_bonn_crowd"
+MODEL = SHARED / "models" / "yolov8n_320_quant_pc_ii_seg_coco-st.tflite"
+
+
+def _litert_missing() -> str | None:
+    try:
+        import ai_edge_litert  # noqa: F401
+    except ImportError:
+        return "the LiteRT runtime is not installed (pip install -e '.[litert]')"
+    return None
+
+
+def _metrics(out: Path) -> dict:
+    return json.loads((out / "metrics.json").read_text())["metrics"]
+
+
+@pytest.mark.skipif(not RPY.is_dir(), reason=f"the TUM fr1/rpy slice is not at {RPY} (../shared is absent)")
+def test_fr1_rpy_window_is_tracked_to_a_centimetre(tmp_path):
+    out = tmp_path / "rpy"
+    assert main(["run", "--path", str(RPY), "--frames", "20", "--baseline", "--quiet", "--out", str(out)]) == 0
+    m = _metrics(out)
+    assert m["frames"] == 20
+    ate = m["trajectory"]["ate_rmse_cm"]
+    assert ate is not None and ate < 1.5, f"ATE {ate:.2f} cm on the first 20 frames"
+    images = m["images"]
+    assert images["psnr_static_depth_db"] > 24.0, images["psnr_static_depth_db"]
+    assert images["ghost_fraction"] is not None and images["ghost_fraction"] < 0.02
+    assert not m["flags"].get("tracking_rejected")
+
+
+@pytest.mark.skipif(not CROWD.is_dir(), reason=f"the BONN crowd slice is not at {CROWD} (../shared is absent)")
+@pytest.mark.skipif(not MODEL.is_file(), reason=f"the shared YOLOv8n-seg model is not at {MODEL} (../shared is absent)")
+@pytest.mark.skipif(_litert_missing() is not None, reason=_litert_missing() or "")
+def test_crowd_window_people_are_excluded_chairs_are_not(tmp_path):
+    """25 frames from the moment a person walks across the office (frame 80 of the slice),
+    segmented live by the shared model: the person is kept out of tracking and the map,
+    chairs are not, and the tracker stays within a few centimetres. Measured when written:
+    person 0.8+ of settled pairs, ATE 2.3 cm, ghosts 6.6 % (the issue's target is 2 %, not
+    met yet: README "Real data"), so the ghost bound here only guards against worse."""
+    out = tmp_path / "crowd"
+    assert main(["run", "--path", str(CROWD), "--seg-model", str(MODEL), "--set", "data.start=80", "--frames", "25",
+                 "--quiet", "--out", str(out)]) == 0
+    m = _metrics(out)
+    by_class = m["exclusion_by_class"]
+    person = by_class["person"]
+    assert person["pairs_settled"] >= 15
+    assert person["share_excluded_settled"] >= 0.8, person
+    chair = by_class.get("chair")
+    if chair and chair["pairs_settled"]:
+        assert chair["share_excluded_settled"] <= 0.2, chair
+    assert m["trajectory"]["ate_rmse_cm"] < 3.0
+    assert m["images"]["ghost_fraction"] is not None and m["images"]["ghost_fraction"] < 0.10
