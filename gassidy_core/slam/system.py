@@ -55,6 +55,14 @@ UNCOVERED_ALPHA = 0.5  # rendered opacity below which the map does not cover a p
 GN_MIN_ALPHA = 0.95  # rendered opacity a pixel needs to serve as reference of the Gauss-Newton fine phase
 
 
+def _within_motion_cap(step: torch.Tensor) -> bool:
+    """Is the relative motion ``step`` [4, 4] finite and within what a hand-held camera
+    does between two frames (``CV_MAX_STEP_M``, ``CV_MAX_STEP_RAD``)?"""
+    xi = se3_log(step)
+    return bool(torch.isfinite(xi).all()) and float(xi[:3].norm()) <= CV_MAX_STEP_M \
+        and float(xi[3:].norm()) <= CV_MAX_STEP_RAD
+
+
 def id_image_from_instances(instances: Iterable[Instance], shape: tuple[int, int]) -> np.ndarray:
     """[H, W] int64 instance ids, 0 = background; later instances win where masks overlap."""
     ids = np.zeros(shape, np.int64)
@@ -140,10 +148,9 @@ class SlamSystem:
         if self.cfg.tracking.constant_velocity and len(self.poses_c2w) >= 2:
             T_prev2 = se3_inverse(torch.as_tensor(self.poses_c2w[-2]))
             step = T_prev @ se3_inverse(T_prev2)
-            xi = se3_log(step)
             # A motion beyond what a hand-held camera does between frames is a tracking
             # failure, not a velocity: extrapolating it would compound the error every frame.
-            if float(xi[:3].norm()) <= CV_MAX_STEP_M and float(xi[3:].norm()) <= CV_MAX_STEP_RAD:
+            if _within_motion_cap(step):
                 return step @ T_prev
         return T_prev
 
@@ -208,10 +215,7 @@ class SlamSystem:
     def _plausible_step(self, T: torch.Tensor, T_prev: torch.Tensor, tf, exposure: tuple[float, float]) -> bool:
         """Is ``T`` a believable pose after ``T_prev``: within the constant-velocity cap of
         motion per frame, and no worse explained by the map than ``T_prev``?"""
-        step = se3_log(T.to(torch.float64) @ se3_inverse(T_prev))
-        if not bool(torch.isfinite(step).all()):
-            return False
-        if float(step[:3].norm()) > CV_MAX_STEP_M or float(step[3:].norm()) > CV_MAX_STEP_RAD:
+        if not _within_motion_cap(T.to(torch.float64) @ se3_inverse(T_prev)):
             return False
         here = self.tracker.background_loss(self.gaussians, T, tf, exposure)
         before = self.tracker.background_loss(self.gaussians, T_prev, tf, exposure)
