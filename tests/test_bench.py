@@ -122,7 +122,7 @@ def test_absent_real_sequences_are_skipped_with_a_line_each(tmp_path, capsys):
     root = tmp_path / "data"
     (root / "tum" / "rgbd_dataset_freiburg3_walking_xyz").mkdir(parents=True)  # present, sorted by dataset
     sel = select("all", str(root))
-    assert sel.present[:3] == list(SUITES["synthetic"]) and "tum/walk_xyz" in sel.present
+    assert sel.present[:len(SUITES["synthetic"])] == list(SUITES["synthetic"]) and "tum/walk_xyz" in sel.present
     skipped = dict(sel.skipped)
     assert set(skipped) == set(SUITES["tum"] + SUITES["bonn"]) - {"tum/walk_xyz"}
     assert "rgbd_bonn_balloon2" in skipped["bonn/balloon2"] and str(root) in skipped["bonn/balloon2"]

@@ -125,12 +125,20 @@ def test_static_variant_has_a_segmented_chair_and_nothing_moves():
         assert seq.labels[f.stem]["present"] == [1]
 
 
-def test_crowd_has_several_people_filling_the_view():
-    seq = generate_sequence("crowd", n_frames=2, width=64, height=48, seed=0)
+def test_crowd_is_as_hard_as_tum_walking():
+    """The hard scene of the bench (issue 10, item 4): two or more people close to the
+    camera covering 20-40 % of the image, the camera at TUM walking speed (0.2-0.4 m/s)."""
+    seq = generate_sequence("crowd", n_frames=30, width=64, height=48, seed=0)
     people = [i for i, c in seq.instances_classes.items() if c == "person"]
     assert len(people) >= 2
-    ids = seq.frames[0].extras["instance_ids"]
-    assert np.isin(ids, people).mean() > 0.1
+    coverage = [np.isin(f.extras["instance_ids"], people).mean() for f in seq.frames]
+    assert 0.2 <= min(coverage) and max(coverage) <= 0.4, (min(coverage), max(coverage))
+    positions = np.stack([f.gt_pose_c2w[:3, 3] for f in seq.frames])
+    times = np.array([f.timestamp for f in seq.frames])
+    speed = np.linalg.norm(np.diff(positions, axis=0), axis=1) / np.diff(times)
+    assert 0.2 <= speed.mean() <= 0.4, speed.mean()
+    moving = [set(seq.labels[f.stem]["moving"]) for f in seq.frames]
+    assert sum(len(m & set(people)) >= 2 for m in moving) >= len(moving) // 2  # people walk, not stand
 
 
 def test_sensor_holes_range_and_noise_growing_with_depth():

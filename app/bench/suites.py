@@ -16,7 +16,9 @@ __all__ = ["SUITES", "SUITE_NAMES", "Settings", "QUICK", "FULL", "REAL", "settin
            "slug"]
 
 SUITES: dict[str, tuple[str, ...]] = {
-    "synthetic": ("synthetic/walking", "synthetic/moved_box", "synthetic/static"),
+    # crowd: the hard scene (three people close to the camera, 20-40 % of the view, the
+    # camera at TUM walking speed), where a static SLAM should be clearly hurt.
+    "synthetic": ("synthetic/walking", "synthetic/moved_box", "synthetic/static", "synthetic/crowd"),
     "tum": ("tum/walk_xyz", "tum/walk_half", "tum/walk_static", "tum/sit_half"),
     "bonn": ("bonn/balloon", "bonn/balloon2", "bonn/ps_track", "bonn/ps_track2", "bonn/mv_box2"),
     # The real slices in ../shared/data (GASSIDY_DATA=../shared/data): people walking close
@@ -26,8 +28,6 @@ SUITES: dict[str, tuple[str, ...]] = {
 SUITE_NAMES = (*SUITES, "all")
 # "all" is the paper's tables and the synthetic scenes; the real slices are a suite of their own.
 _ALL = ("synthetic", "tum", "bonn")
-# The full synthetic suite also runs the crowd (three people close to the camera).
-_FULL_EXTRA = {"synthetic": ("synthetic/crowd",)}
 
 
 @dataclass(frozen=True)
@@ -40,9 +40,9 @@ class Settings:
 
 
 # The README's main job: 160x120 processing, tracking at that size, a keyframe at least
-# every 5 frames. 30 frames x 3 variants x (Gassidy + baseline) fits the 10-minute budget
-# of --quick on 2 idle cores: about a minute per run at the 0.5-0.6 frames/s that
-# benchmarks/slam.py measured at these settings.
+# every 5 frames. 30 frames x 4 variants x (Gassidy + baseline) takes about 10 minutes
+# on 2 idle cores: a minute or so per run at the 0.5-0.6 frames/s that benchmarks/slam.py
+# measured at these settings.
 QUICK = Settings("quick", 30, ("data.width=160", "data.height=120", "tracking.resolution_scale=1.0",
                                "keyframes.max_gap=5"))
 # Full: 320x240 processing (tracking at half of it, the config default), longer sequences
@@ -108,8 +108,6 @@ def _candidates(suite: str, full: bool) -> list[str]:
     out: list[str] = []
     for n in names:
         out += SUITES[n]
-        if full:
-            out += _FULL_EXTRA.get(n, ())
     return out
 
 

@@ -23,13 +23,14 @@ from gassidy_core.data.synthetic.sensor import KinectModel, apply_depth_model, a
 from gassidy_core.errors import ConfigError
 from gassidy_core.segmentation.base import Instance
 
-GENERATOR_VERSION = "gassidy-synth 1.0"
+GENERATOR_VERSION = "gassidy-synth 1.1"  # 1.1: the crowd camera at TUM walking speed
 VARIANTS = ("walking", "moved_box", "static", "crowd")
 # TUM freiburg3 (Kinect) colour intrinsics at 640x480
 TUM_FR3_INTRINSICS = Intrinsics(fx=535.4, fy=539.2, cx=320.1, cy=247.6, width=640, height=480)
 FIRST_TIMESTAMP = 1_000_000_000.0
 DEPTH_TIME_OFFSET = 0.0005  # depth is stamped slightly after rgb, as in TUM
 DEFAULT_EYE = (0.0, -1.5, 1.35)
+CROWD_ORBIT_PERIOD_S = 20.0  # the crowd camera's to-and-fro period: 0.3-0.4 m/s, as TUM walking_*
 DEFAULT_TARGET = (0.0, 0.7, 0.85)
 
 
@@ -121,8 +122,9 @@ class SyntheticGenerator:
 
     def _camera_path(self, n: int) -> np.ndarray:
         rng = self._rng(1)
-        if self.variant == "crowd":  # like walking_halfsphere
-            return motion.orbit_path(n, self.fps, rng, centre=(0.0, 0.4, 1.0), radius=2.0, height=1.35)
+        if self.variant == "crowd":  # like walking_halfsphere, at its camera speed (~0.3 m/s)
+            return motion.orbit_path(n, self.fps, rng, centre=(0.0, 0.4, 1.0), radius=2.0, height=1.35,
+                                     period_s=CROWD_ORBIT_PERIOD_S)
         if self.variant == "static":  # like walking_static: the camera is almost still
             return motion.handheld_path(n, self.fps, rng, DEFAULT_EYE, DEFAULT_TARGET, trans_amp=(0.03, 0.02, 0.02),
                                         target_amp=(0.03, 0.02, 0.02), roll_amp=0.01)
