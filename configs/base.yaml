@@ -36,10 +36,12 @@ dynamics:
   aic_rule: lower        # lower (lower AIC wins) | paper_literal (1 component when AIC_2 > 0, as the paper's §IV)
   static_frames_to_return: 3  # >= 1; consecutive static frames before an excluded object is used again
   gmm_max_components: 2  # 1 or 2; 1 = nothing is ever dynamic
-  evidence: flows_and_depth  # flows (the paper: loss flows -> GMM -> theta alone) | flows_and_depth (or the
-                         # object's pixels disagree with the map's depth at the tracked pose)
-  depth_margin_m: 0.15   # > 0; observed and rendered depth further apart than this disagree (metres)
+  evidence: flows_and_depth  # flows (the paper: loss flows -> GMM -> theta alone) | flows_and_depth (the map's
+                         # depth at the coarse pose also decides: see depth_conflict and flows_frames)
+  depth_margin_m: 0.15   # > 0; an object's pixel observed nearer than the map's surface by more than this disagrees
   depth_conflict: 0.3    # [0, 1]; flows_and_depth: dynamic when more than this share of its pixels disagree
+  flows_frames: 1        # >= 1; flows_and_depth: frames in a row the flows alone must call an object dynamic
+                         # (configs/bonn.yaml, tum.yaml: 2; on real furniture their verdicts are scattered)
   seed: 0                # GMM random seed
 
 keyframes:

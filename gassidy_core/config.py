@@ -344,12 +344,16 @@ class DynamicsConfig(_Section):
     gmm_max_components: int = _field(2, "largest GMM component count tried (1 = never dynamic)", range=(1, 2))
     evidence: Literal["flows", "flows_and_depth"] = _field(
         "flows_and_depth", "what makes an object dynamic: flows = the paper's loss flows -> GMM -> theta alone; "
-        "flows_and_depth = that, or its pixels disagreeing with the map's depth (depth_conflict)"
+        "flows_and_depth = its pixels standing in front of the map's depth (depth_conflict), or the flows "
+        "over flows_frames frames in a row"
     )
-    depth_margin_m: float = _field(0.15, "observed and rendered depth further apart than this disagree (metres)",
-                                   **_POSITIVE)
+    depth_margin_m: float = _field(0.15, "observed depth nearer than the rendered by more than this disagrees "
+                                   "(metres)", **_POSITIVE)
     depth_conflict: float = _field(
         0.3, "flows_and_depth: dynamic when more than this share of the object's pixels disagree", range=(0, 1)
+    )
+    flows_frames: int = _field(
+        1, "flows_and_depth: frames in a row the flows alone must call an object dynamic before it is", range=(1, None)
     )
     seed: int = _field(0, "random seed of the GMM fit")
 

@@ -111,11 +111,28 @@ def test_depth_conflicts_count_only_pixels_the_map_has_seen():
     ids = np.zeros((10, 10), int)
     ids[:, :5] = 7          # object 7: half of it 1 m in front of the map
     obs[:5, :5] = 1.0
+    obs[5:8, :5] = 2.1      # ... within the margin elsewhere
     ids[:, 5:] = 8          # object 8: where the map is empty
     alpha[:, 5:] = 0.2
     c = depth_conflicts(rend, alpha, obs, ids, [7, 8, 9], margin_m=0.15, min_pixels=5)
     assert c[7] == pytest.approx(0.5)
     assert np.isnan(c[8]) and np.isnan(c[9])
+
+
+def test_depth_conflicts_are_one_sided():
+    """Seen behind the map (its blended edges, a walker's stale Gaussians in front of it)
+    is no evidence that the object itself moved; seen in front is."""
+    rend = np.full((10, 10), 2.0)
+    alpha = np.ones((10, 10))
+    ids = np.zeros((10, 10), int)
+    ids[:5] = 7
+    ids[5:] = 8
+    obs = rend.copy()
+    obs[:5] = 3.0           # object 7 entirely behind the map's surface
+    obs[5:7] = 1.5          # object 8: 2 of 5 rows in front
+    c = depth_conflicts(rend, alpha, obs, ids, [7, 8], margin_m=0.15, min_pixels=5)
+    assert c[7] == 0.0
+    assert c[8] == pytest.approx(0.4)
 
 
 # ----------------------------------------------------------------------------- ghost measure
@@ -155,3 +172,17 @@ def test_exclusion_by_class_counts_settled_pairs_and_ids():
     assert p["ids"] == 2 and p["ids_in_view_3_frames"] == 1
     assert p["dynamic_by"] == {"depth": 2, "flows+depth": 1}
     assert s["chair"]["share_excluded"] == 0.0 and s["chair"]["pairs_settled"] == 1
+
+
+def test_evidence_combination_in_both_readings():
+    from gassidy_core.slam.dynamics import combine_evidence
+
+    flows = {1, 2, 3}
+    conflicts = {1: 0.01, 2: 0.5, 3: float("nan"), 4: 0.6, 5: 0.1}
+    streak = {1: 1, 2: 1, 3: 2}
+    # the paper's reading: the GMM alone, whatever the depth says, from the first frame on
+    assert combine_evidence(flows, conflicts, "flows", 0.3, streak, 2) == {1: "flows", 2: "flows", 3: "flows"}
+    # with depth: 4 stands in front of the map; the flows alone need two frames in a row (3)
+    got = combine_evidence(flows, conflicts, "flows_and_depth", 0.3, streak, 2)
+    assert got == {2: "flows+depth", 3: "flows", 4: "depth"}
+    assert 1 in combine_evidence(flows, conflicts, "flows_and_depth", 0.3, streak, 1)

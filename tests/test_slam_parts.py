@@ -572,3 +572,39 @@ def test_keyframe_when_the_view_shows_too_little_map() -> None:
     assert d.is_keyframe and d.reason == "uncovered"
     with pytest.raises(ValueError, match="max_uncovered"):
         KeyframeSelector(max_uncovered=1.5)
+
+
+def test_probation_gaussians_do_not_make_every_frame_a_keyframe() -> None:
+    """An excluded object's probation Gaussians are re-seeded on each keyframe and pruned
+    on the next: counted in the co-visibility, each keyframe's set looked new to the next
+    frame. Only the map proper counts."""
+    from gassidy_core.gaussians import GaussianMap
+    from gassidy_core.slam.system import keyframe_visible_uids
+
+    pts = torch.zeros(10, 3)
+    gmap = GaussianMap.from_points(pts, torch.full_like(pts, 0.5), torch.full((10,), 0.01), 0, 0)
+    gmap.add(GaussianMap.from_points(pts[:10], torch.full_like(pts, 0.5), torch.full((10,), 0.01), 7, 1))
+    visible = torch.ones(len(gmap), dtype=torch.bool)
+    sel = KeyframeSelector(iou_max=0.8)
+    assert sel.decide(0, keyframe_visible_uids(gmap, visible, {7}), np.eye(4), 2.0).is_keyframe
+    # the next keyframe replaced the probation copy: same background, new object uids
+    gmap.prune(gmap.select_objects({7}))
+    gmap.add(GaussianMap.from_points(pts[:10], torch.full_like(pts, 0.5), torch.full((10,), 0.01), 7, 2))
+    assert not sel.decide(1, keyframe_visible_uids(gmap, visible, {7}), np.eye(4), 2.0).is_keyframe
+    # counting them, the same view shares only half of its Gaussians with the keyframe
+    assert covisibility(keyframe_visible_uids(gmap, visible, set()), gmap.uids[:10])[0] == pytest.approx(0.5)
+
+
+def test_uncovered_share_leaves_out_excluded_objects() -> None:
+    """The map is not meant to cover an excluded person: no keyframe can seed there."""
+    from gassidy_core.slam.system import uncovered_share
+
+    alpha = torch.ones(4, 6)
+    alpha[:, :3] = 0.0                      # the map covers the right half only
+    depth = torch.full((4, 6), 2.0)
+    depth[0, 5] = 0.0                       # a hole: never counted
+    ids = np.zeros((8, 12), np.int64)       # at twice the resolution
+    ids[:, :4] = 5                          # object 5 over most of the uncovered half
+    assert uncovered_share(alpha, depth, ids, set()) == pytest.approx(12 / 23)
+    assert uncovered_share(alpha, depth, ids, {5}) == pytest.approx(4 / 15)
+    assert uncovered_share(alpha, depth[:2], ids, set()) == 0.0

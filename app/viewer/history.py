@@ -127,7 +127,7 @@ class ObjectRecord:
     static_streak: int
     frames_until_return: int
     loss_flow: np.ndarray     # [K-1] float32
-    depth_conflict: float = float("nan")  # share of its pixels off the map's depth; NaN: map not there
+    depth_conflict: float = float("nan")  # share of its pixels in front of the map's surface; NaN: map not there
     dynamic_by: str = ""      # "flows", "depth", "flows+depth"; "" when static
 
     @classmethod

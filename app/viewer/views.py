@@ -79,7 +79,7 @@ def decisions_markdown(rec: FrameRecord | None) -> str:
             + (" · keyframe" if rec.keyframe else ""))
     if not rec.objects:
         return head + "\n\n_no objects in this frame_"
-    rows = ["| id | class | P(dyn) | depth off | decision | state | back in |", "|---:|---|---:|---:|---|---|---:|"]
+    rows = ["| id | class | P(dyn) | in front of map | decision | state | back in |", "|---:|---|---:|---:|---|---|---:|"]
     for o in rec.objects:
         back = str(o.frames_until_return) if o.excluded else "—"
         off = "—" if not math.isfinite(o.depth_conflict) else f"{100 * o.depth_conflict:.0f} %"

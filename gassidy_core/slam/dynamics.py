@@ -27,6 +27,8 @@ __all__ = [
     "LossFlows",
     "GmmDecision",
     "classify",
+    "combine_evidence",
+    "depth_conflicts",
     "ObjectState",
     "LifecycleTable",
     "VALUE_SCALE_FLOOR",
@@ -297,25 +299,54 @@ CONFLICT_MIN_ALPHA = 0.95
 
 def depth_conflicts(rendered_depth, rendered_alpha, observed_depth, id_image, object_ids: Iterable[int],
                     margin_m: float, min_pixels: int = 20) -> dict[int, float]:
-    """Per object: the share of its pixels where the observed depth and the map's depth
-    (rendered at the tracked pose) differ by more than ``margin_m``, among its pixels with
-    valid observed depth where the map is opaque. NaN when fewer than ``min_pixels`` such
-    pixels exist (the map has not seen there: no evidence either way).
+    """Per object: the share of its pixels observed in front of the map's surface there
+    (rendered at the tracked pose) by more than ``margin_m``, among its pixels with valid
+    observed depth where the map is opaque. NaN when fewer than ``min_pixels`` such pixels
+    exist (the map has not seen there: no evidence either way).
 
-    A static object agrees with the map wherever the map has seen it; an object that moved
-    stands in front of the background the map has there (or the map still holds it where
-    it was). All images [H, W] at one resolution (numpy or torch)."""
+    An object that moved stands in front of the background the map holds where it is now;
+    a static object agrees with the map wherever the map has seen it. One-sided on purpose:
+    on real data static furniture is seen *behind* the map at its edges, where the map
+    blends it with the wall, and wherever a walker's stale Gaussians stand in front of it
+    (BONN crowd: 20-40 % of a desk's pixels behind the map by more than 0.15 m, none in
+    front; walking people 10-100 % in front). All images [H, W] at one resolution (numpy
+    or torch)."""
     rd = np.asarray(rendered_depth, dtype=np.float64)
     ra = np.asarray(rendered_alpha, dtype=np.float64)
     od = np.nan_to_num(np.asarray(observed_depth, dtype=np.float64), nan=0.0)
     ids = np.asarray(id_image)
     usable = (od > 0) & (ra > CONFLICT_MIN_ALPHA) & (rd > 0)
-    disagree = np.abs(od - rd) > margin_m
+    disagree = od < rd - margin_m
     out: dict[int, float] = {}
     for oid in object_ids:
         sel = usable & (ids == int(oid))
         n = int(sel.sum())
         out[int(oid)] = float(disagree[sel].sum()) / n if n >= min_pixels else float("nan")
+    return out
+
+
+def combine_evidence(flows_dynamic: Iterable[int], conflicts: dict[int, float], evidence: str,
+                     conflict_min: float, flows_streak: dict[int, int] | None = None,
+                     flows_frames: int = 1) -> dict[int, str]:
+    """This frame's dynamic objects and what made each one so ("flows", "depth",
+    "flows+depth"); an object not in the result is static.
+
+    ``evidence="flows"`` (the paper): the GMM's verdict alone (``flows_dynamic``).
+    ``"flows_and_depth"``: also dynamic when its depth conflict (:func:`depth_conflicts`)
+    exceeds ``conflict_min``; and the flows alone make an object dynamic only once they
+    have called it so in ``flows_frames`` of its frames in a row (``flows_streak``: that
+    count per object, this frame included). Measured on BONN crowd: the flows called a
+    static desk dynamic in a fifth of its frames, scattered; walking people in runs.
+    NaN conflicts (the map has not seen there) are no evidence.
+    """
+    flows_dynamic = {int(oid) for oid in flows_dynamic}
+    if evidence != "flows_and_depth":
+        return {oid: "flows" for oid in flows_dynamic}
+    streak = flows_streak or {}
+    out = {oid: "flows" for oid in flows_dynamic if streak.get(oid, 1) >= flows_frames}
+    for oid, c in conflicts.items():
+        if c > conflict_min:
+            out[oid] = "flows+depth" if oid in flows_dynamic else "depth"
     return out
 
 

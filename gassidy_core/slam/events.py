@@ -46,6 +46,9 @@ FLAGS = (
     "nonfinite_loss",     # a pose update was rejected because the loss was not finite
     "segmenter_failed",   # the frame was processed with no objects
     "tracking_not_converged",  # the fine phase hit its iteration cap
+    "fine_rejected",      # the fine phase's pose was implausible; the coarse phase's stands
+    "tracking_rejected",  # neither phase's pose was plausible; the previous pose stands
+    "gauss_newton_rejected",  # tracking.fine_solver gauss_newton: the alignment was not accepted
 )
 
 
@@ -56,12 +59,12 @@ class ObjectDecision:
     id: int                   # persistent instance id (never 0)
     class_name: str
     p_dynamic: float          # mean GMM posterior of the non-static component; NaN when unknown
-    dynamic_now: bool         # p_dynamic > theta in this frame
+    dynamic_now: bool         # judged dynamic this frame (p_dynamic > theta; with flows_and_depth, see dynamic_by)
     excluded: bool            # lifecycle: left out of tracking and mapping
     static_streak: int        # consecutive static classifications while excluded
     frames_until_return: int  # static frames still needed before it is used again (0 = in use)
     loss_flow: list[float]    # [K-1] dL_k = L_{k+1} - L_k over the coarse iterations
-    depth_conflict: float = float("nan")  # share of its pixels off the map's depth (NaN: map not there)
+    depth_conflict: float = float("nan")  # share of its pixels in front of the map's surface (NaN: map not there)
     dynamic_by: str = ""      # what made it dynamic this frame: "flows", "depth", "flows+depth"; "" = static
 
 

@@ -29,7 +29,7 @@ from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import gaussian_covariances, nearest_rigid, se3_inverse, se3_log
 from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.segmentation.base import Instance
-from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify, depth_conflicts
+from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify, combine_evidence, depth_conflicts
 from gassidy_core.slam.events import (
     EventBus,
     FrameImages,
@@ -61,6 +61,39 @@ def _within_motion_cap(step: torch.Tensor) -> bool:
     xi = se3_log(step)
     return bool(torch.isfinite(xi).all()) and float(xi[:3].norm()) <= CV_MAX_STEP_M \
         and float(xi[3:].norm()) <= CV_MAX_STEP_RAD
+
+
+def keyframe_visible_uids(gmap: GaussianMap, visible: torch.Tensor, excluded: set[int]) -> torch.Tensor:
+    """The uids of the Gaussians a view touched (``visible`` bool [N]) that count for the
+    keyframe co-visibility: the map proper, not excluded objects' probation Gaussians.
+    Those are re-seeded on every keyframe and pruned on the next, so counting them made
+    each keyframe's set new to the next frame (BONN crowd: a keyframe on every frame for
+    27 frames while people were excluded, each re-seeding them next to where they stood)."""
+    counted = visible
+    if excluded:
+        counted = counted & ~gmap.select_objects(excluded)
+    return gmap.uids[counted]
+
+
+def uncovered_share(alpha: torch.Tensor, observed_depth: torch.Tensor, id_image: np.ndarray,
+                    excluded: set[int]) -> float:
+    """Share of the pixels with depth where the map renders (almost) nothing
+    (``alpha`` < ``UNCOVERED_ALPHA``), at ``alpha``'s resolution; ``id_image`` is resized to
+    it (nearest). Pixels of excluded objects do not count: no keyframe can seed the map
+    there, so counting them asked for a keyframe on every frame while a person stood in
+    front of a surface the map had not seen. 0 when no pixel counts or shapes disagree."""
+    import cv2
+
+    if observed_depth.shape != alpha.shape:
+        return 0.0
+    counted = observed_depth > 0
+    if excluded:
+        ids_small = cv2.resize(np.asarray(id_image, np.int32), (alpha.shape[1], alpha.shape[0]),
+                               interpolation=cv2.INTER_NEAREST)
+        counted &= ~torch.as_tensor(np.isin(ids_small, sorted(excluded)))
+    if not bool(counted.any()):
+        return 0.0
+    return float((alpha[counted] < UNCOVERED_ALPHA).float().mean())
 
 
 def id_image_from_instances(instances: Iterable[Instance], shape: tuple[int, int]) -> np.ndarray:
@@ -119,6 +152,7 @@ class SlamSystem:
         self.mapper = Mapper(cfg.mapping, cfg.loss, intrinsics, self.render_settings, seed=cfg.dynamics.seed)
         self.exposure = (0.0, 0.0)  # the last tracked frame's (log gain, bias), tracking.exposure
         self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
+        self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
         for key, on in (("mapping.threaded", cfg.mapping.threaded),
                         ("tracking.pyramid_levels > 1", cfg.tracking.pyramid_levels > 1)):
             if on:
@@ -322,19 +356,18 @@ class SlamSystem:
             coarse, flows = self.tracker.coarse(self.gaussians, T_init, tf, expo_init)
             timing["coarse"] = coarse.time_ms
             t0 = time.perf_counter()
+            d = cfg.dynamics
             if dynamic and present and flows is not None:
-                d = cfg.dynamics
                 decision = classify(flows, d.theta, d.aic_rule, d.gmm_max_components, d.seed)
-            dyn_now = set(decision.dynamic_now) if decision is not None else set()
-            dynamic_by.update({oid: "flows" for oid in dyn_now})
+            flows_dynamic = set(decision.dynamic_now) if decision is not None else set()
             if dynamic and present and coarse.last_render is not None:
-                # Logged in both readings; a decision only with evidence = flows_and_depth.
+                # Logged in both readings; part of the decision only with evidence = flows_and_depth.
                 conflicts = self._depth_conflicts(coarse.last_render, tf, present)
-                if cfg.dynamics.evidence == "flows_and_depth":
-                    for oid, c in conflicts.items():
-                        if c > cfg.dynamics.depth_conflict:
-                            dynamic_by[oid] = "flows+depth" if oid in dyn_now else "depth"
-                            dyn_now.add(oid)
+            for oid in present:
+                self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
+            dynamic_by = combine_evidence(flows_dynamic, conflicts, d.evidence, d.depth_conflict,
+                                          self._flows_streak, d.flows_frames)
+            dyn_now = set(dynamic_by)
             excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
             timing["gmm"] = (time.perf_counter() - t0) * 1e3
             if excluded != excluded_before:  # newly excluded objects may leave ghosts too
@@ -356,12 +389,20 @@ class SlamSystem:
             T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))
             if not self._plausible_step(T, T_prev, tf, fine.exposure):
                 # More motion than a hand-held camera makes between frames, or a pose the map
-                # explains worse than the last one: a lost frame. Keeping it would poison the
-                # velocity guess and the map (measured: fr1/rpy frame 43 ran away to metres).
-                T = T_prev
-                flags.append("tracking_rejected")
-                log.warning("frame %d (%s): tracking result rejected (implausible motion); kept the previous pose",
-                            frame.index, frame.stem)
+                # explains worse than the last one. The fine phase also fits the objects let
+                # in, so its optimum can sit off the background's: then the coarse phase's
+                # pose (the background's alone) stands in. If that fails too, the frame is
+                # lost; keeping it would poison the velocity guess and the map (measured:
+                # fr1/rpy frame 43 ran away to metres), so the previous pose stays.
+                if not torch.equal(coarse.T_w2c, T) and self._plausible_step(coarse.T_w2c, T_prev, tf,
+                                                                             coarse.exposure):
+                    T = coarse.T_w2c
+                    flags.append("fine_rejected")
+                else:
+                    T = T_prev
+                    flags.append("tracking_rejected")
+                    log.warning("frame %d (%s): tracking result rejected (implausible motion); kept the previous "
+                                "pose", frame.index, frame.stem)
             if cfg.tracking.exposure:
                 self.exposure = fine.exposure
             iters = (coarse.iterations, fine.iterations)
@@ -379,17 +420,14 @@ class SlamSystem:
         self._previous = observed if (observed is not None and not (no_map and not first)) else None
         self.timestamps.append(frame.timestamp)
 
-        # Keyframe: co-visibility of the Gaussians this view touched vs the last keyframe's.
-        visible_uids = self.gaussians.uids[last_render.visible] if last_render is not None and len(self.gaussians) \
-            else torch.zeros(0, dtype=torch.int64)
+        # Keyframe: co-visibility of the map proper this view touched vs the last keyframe's.
+        visible_uids = keyframe_visible_uids(self.gaussians, last_render.visible, excluded) \
+            if last_render is not None and len(self.gaussians) else torch.zeros(0, dtype=torch.int64)
         valid_depth = depth[depth > 0]
         median_depth = float(np.median(valid_depth)) if valid_depth.size else 1.0
         uncovered = 0.0
-        if last_render is not None and not first:
-            obs_depth = tf.depth_m if tf is not None else None
-            alpha = last_render.alpha.detach()
-            if obs_depth is not None and obs_depth.shape == alpha.shape and bool((obs_depth > 0).any()):
-                uncovered = float((alpha[obs_depth > 0] < UNCOVERED_ALPHA).float().mean())
+        if last_render is not None and not first and tf is not None:
+            uncovered = uncovered_share(last_render.alpha.detach(), tf.depth_m, id_image, excluded)
         kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth,
                                     uncovered=uncovered) if (first or not no_map) \
             else KeyframeDecision(False, "none", float("nan"), float("nan"), 0.0)
