@@ -40,8 +40,8 @@ dynamics:
                          # depth at the coarse pose also decides: see depth_conflict and flows_frames)
   depth_margin_m: 0.15   # > 0; an object's pixel observed nearer than the map's surface by more than this disagrees
   depth_conflict: 0.3    # [0, 1]; flows_and_depth: dynamic when more than this share of its pixels disagree
-  flows_frames: 1        # >= 1; flows_and_depth: frames in a row the flows alone must call an object dynamic
-                         # (configs/bonn.yaml, tum.yaml: 2; on real furniture their verdicts are scattered)
+  flows_frames: 2        # >= 1; flows_and_depth: frames in a row the flows alone must call an object dynamic
+                         # to exclude it again after it came back (one noisy verdict must not undo a return)
   seed: 0                # GMM random seed
 
 keyframes:

@@ -345,7 +345,7 @@ class DynamicsConfig(_Section):
     evidence: Literal["flows", "flows_and_depth"] = _field(
         "flows_and_depth", "what makes an object dynamic: flows = the paper's loss flows -> GMM -> theta alone; "
         "flows_and_depth = its pixels standing in front of the map's depth (depth_conflict), or the flows "
-        "over flows_frames frames in a row"
+        "(flows_frames in a row for an object that came back)"
     )
     depth_margin_m: float = _field(0.15, "observed depth nearer than the rendered by more than this disagrees "
                                    "(metres)", **_POSITIVE)
@@ -353,7 +353,8 @@ class DynamicsConfig(_Section):
         0.3, "flows_and_depth: dynamic when more than this share of the object's pixels disagree", range=(0, 1)
     )
     flows_frames: int = _field(
-        1, "flows_and_depth: frames in a row the flows alone must call an object dynamic before it is", range=(1, None)
+        2, "flows_and_depth: frames in a row the flows alone must call an object dynamic to exclude it again "
+        "after it came back (1 = as the first time)", range=(1, None)
     )
     seed: int = _field(0, "random seed of the GMM fit")
 

@@ -246,6 +246,20 @@ class SlamSystem:
         return PhaseResult(res.T_w2c, res.iterations, np.zeros((0, 1)), converged=res.ok,
                            time_ms=(time.perf_counter() - t0) * 1e3, exposure=res.exposures[0])
 
+    def _flows_frames_needed(self, present: list[int], excluded_now: set[int]) -> dict[int, int]:
+        """Frames in a row the flows alone must call each object dynamic: one, as the paper,
+        except for an object that came back after an exclusion (it stopped and was judged
+        static again): then ``dynamics.flows_frames``, so that one noisy verdict does not undo
+        the return (measured: a stopped synthetic box re-excluded in 5 of its last 14 frames
+        by single verdicts; the flows' verdicts on static furniture are scattered, on walking
+        people they come in runs)."""
+        need = {}
+        for oid in present:
+            came_back = oid in self.lifecycle and oid not in excluded_now \
+                and self.lifecycle.state(oid).times_dynamic > 0
+            need[oid] = self.cfg.dynamics.flows_frames if came_back else 1
+        return need
+
     def _plausible_step(self, T: torch.Tensor, T_prev: torch.Tensor, tf, exposure: tuple[float, float]) -> bool:
         """Is ``T`` a believable pose after ``T_prev``: within the constant-velocity cap of
         motion per frame, and no worse explained by the map than ``T_prev``?"""
@@ -316,6 +330,7 @@ class SlamSystem:
         conflicts: dict[int, float] = {}
         dynamic_by: dict[int, str] = {}
         excluded: set[int] = set()
+        moved_on: set[int] = set()
         iters = (0, 0)
         # This frame at tracking resolution, for the next frame's frame-to-frame alignment.
         observed = make_tracking_frame(frame.rgb, depth, id_image, [], self.intrinsics, lam,
@@ -366,9 +381,10 @@ class SlamSystem:
             for oid in present:
                 self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
             dynamic_by = combine_evidence(flows_dynamic, conflicts, d.evidence, d.depth_conflict,
-                                          self._flows_streak, d.flows_frames)
+                                          self._flows_streak, self._flows_frames_needed(present, excluded_before))
             dyn_now = set(dynamic_by)
             excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
+            moved_on = dyn_now & excluded
             timing["gmm"] = (time.perf_counter() - t0) * 1e3
             if excluded != excluded_before:  # newly excluded objects may leave ghosts too
                 tf = make_tracking_frame(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
@@ -445,6 +461,12 @@ class SlamSystem:
                                            stats.n_pruned_dynamic))
             if self.map_snapshots:
                 self.bus.publish(self.map_snapshot(frame.index, excluded))
+
+        if moved_on and not kdec.is_keyframe:
+            # An excluded object judged dynamic again has moved on from its Gaussians (those
+            # seeded before it was judged dynamic, or its probation copy): they would stand in
+            # the map as ghosts until the next keyframe, which re-seeds it (and prunes them).
+            self.gaussians.prune(self.gaussians.select_objects(moved_on))
 
         objects = []
         for oid in present:
