@@ -416,6 +416,10 @@ class MappingConfig(_Section):
         "around their pixel by more than this (metres; 0 = off). Removes ghosts of objects that moved on, "
         "whatever their id", range=(0, None),
     )
+    prune_moved_on: bool = _field(
+        False, "between keyframes, remove the Gaussians of an excluded object as soon as it is judged dynamic "
+        "again (they stand where it was: ghosts); false = only on the next keyframe",
+    )
 
 
 @dataclass(frozen=True)

@@ -462,7 +462,7 @@ class SlamSystem:
             if self.map_snapshots:
                 self.bus.publish(self.map_snapshot(frame.index, excluded))
 
-        if moved_on and not kdec.is_keyframe:
+        if moved_on and not kdec.is_keyframe and cfg.mapping.prune_moved_on:
             # An excluded object judged dynamic again has moved on from its Gaussians (those
             # seeded before it was judged dynamic, or its probation copy): they would stand in
             # the map as ghosts until the next keyframe, which re-seeds it (and prunes them).
