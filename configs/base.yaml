@@ -70,9 +70,8 @@ mapping:
                          # object can be judged static and return (false: none from dynamic pixels)
   carve_margin_m: 0.15   # >= 0; on keyframes remove Gaussians the sensor sees through (in front of every
                          # observed depth around their pixel by more than this, metres): ghosts; 0 = off
-  prune_moved_on: false  # true: between keyframes, remove an excluded object's Gaussians as soon as it is
-                         # judged dynamic again (ghosts where it was); false: on the next keyframe. BONN crowd:
-                         # ghosts 5.8 -> 2.2 %, but 1.7 -> 18.9 cm on a window that starts with people in view
+  prune_moved_on: true   # between keyframes, remove an excluded object's probation Gaussians as soon as it is
+                         # judged dynamic again (ghosts where it was); false: on the next keyframe
 
 slam:
   dynamic: true          # false = the static GS-SLAM-style baseline (no masks, lifecycle, pruning)

@@ -417,8 +417,8 @@ class MappingConfig(_Section):
         "whatever their id", range=(0, None),
     )
     prune_moved_on: bool = _field(
-        False, "between keyframes, remove the Gaussians of an excluded object as soon as it is judged dynamic "
-        "again (they stand where it was: ghosts); false = only on the next keyframe",
+        True, "between keyframes, remove an excluded object's probation Gaussians as soon as it is judged "
+        "dynamic again (they stand where it was: ghosts); false = only on the next keyframe",
     )
 
 

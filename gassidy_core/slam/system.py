@@ -153,6 +153,7 @@ class SlamSystem:
         self.exposure = (0.0, 0.0)  # the last tracked frame's (log gain, bias), tracking.exposure
         self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
         self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
+        self._excluded_at_keyframe: dict[int, int] = {}  # per object: keyframe count when it was last excluded
         for key, on in (("mapping.threaded", cfg.mapping.threaded),
                         ("tracking.pyramid_levels > 1", cfg.tracking.pyramid_levels > 1)):
             if on:
@@ -384,7 +385,12 @@ class SlamSystem:
                                           self._flows_streak, self._flows_frames_needed(present, excluded_before))
             dyn_now = set(dynamic_by)
             excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
-            moved_on = dyn_now & excluded
+            for oid in excluded - excluded_before:
+                self._excluded_at_keyframe[oid] = self.n_keyframes
+            # Only probation copies (re-seeded at a keyframe after the exclusion): the
+            # Gaussians an object had before it was excluded go on the next keyframe, as
+            # pruning them at once left a hole where a person stood in the first map.
+            moved_on = {oid for oid in dyn_now & excluded if self.n_keyframes > self._excluded_at_keyframe.get(oid, 0)}
             timing["gmm"] = (time.perf_counter() - t0) * 1e3
             if excluded != excluded_before:  # newly excluded objects may leave ghosts too
                 tf = make_tracking_frame(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
