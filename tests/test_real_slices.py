@@ -61,7 +61,7 @@ def test_crowd_window_people_are_excluded_chairs_are_not(tmp_path):
     person 0.8+ of settled pairs, ATE 2.3 cm, ghosts 6.6 %; this round person 1.0, ATE
     1.67 cm, ghosts 6.6 % (the issue's target is 2 %, not met yet: README "Real data"), so
     the ghost bound here only guards against worse. The map starts with the person in view,
-    the case that `mapping.prune_moved_on` loses (18.9 cm)."""
+    the case that pruning all of a moved-on object's Gaussians at once lost (18.9 cm)."""
     out = tmp_path / "crowd"
     assert main(["run", "--path", str(CROWD), "--seg-model", str(MODEL), "--set", "data.start=80", "--frames", "25",
                  "--quiet", "--out", str(out)]) == 0
