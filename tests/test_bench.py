@@ -198,7 +198,7 @@ def test_real_suite_names_the_shared_slices_with_published_references():
     from app.bench.suites import _candidates
 
     assert SUITES["real"] == ("bonn/crowd", "tum/fr1_rpy")
-    assert "bonn/crowd" not in _candidates("all", full=True)
+    assert "bonn/crowd" not in _candidates("all")
     ref = reference_for("bonn/crowd")
     assert ref["others_ate_cm"]["DynaSLAM"] == 1.6 and ref["ate"] == {}
     assert reference_for("tum/fr1_rpy")["others_ate_cm"]["ORB-SLAM3"] == 2.2

@@ -101,7 +101,7 @@ def _short_reason(name: str, data_root: str | None) -> str | None:
             f"{root / prefix / folder}; set --data-root or $GASSIDY_DATA); download: {url}")
 
 
-def _candidates(suite: str, full: bool) -> list[str]:
+def _candidates(suite: str) -> list[str]:
     if suite not in SUITE_NAMES:
         raise DatasetError(f"unknown suite {suite!r}; choose one of {', '.join(SUITE_NAMES)}")
     names = list(_ALL) if suite == "all" else [suite]
@@ -111,15 +111,14 @@ def _candidates(suite: str, full: bool) -> list[str]:
     return out
 
 
-def select(suite: str, data_root: str | None = None, *, full: bool = False,
-           only: list[str] | None = None) -> Selection:
+def select(suite: str, data_root: str | None = None, *, only: list[str] | None = None) -> Selection:
     """The suite's sequences, split into present and skipped (with the reason).
 
     ``only``: run just these names (each must belong to the suite, or be any other short
     name or folder the user asks for explicitly)."""
     from gassidy_core.data.registry import resolve
 
-    names = list(only) if only else _candidates(suite, full)
+    names = list(only) if only else _candidates(suite)
     sel = Selection([], [])
     for name in names:
         if name.startswith("synthetic/") or name == "synthetic":

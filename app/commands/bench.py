@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     # report's command lines stay copy-pasteable from the checkout rather than naming /home/...
     out = Path(args.out).expanduser()
     runs_dir = Path(args.runs_dir).expanduser() if args.runs_dir else out / "runs"
-    sel = select(args.suite, args.data_root, full=not args.quick, only=args.sequences or None)
+    sel = select(args.suite, args.data_root, only=args.sequences or None)
     for name, reason in sel.skipped:
         _log(f"gassidy bench: skipping {name}: {reason}")
     threads = args.threads if args.threads is not None else default_threads(args.jobs)

@@ -42,7 +42,7 @@ from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda
 from gassidy_core.slam.odometry import Reference, align_frame
 from gassidy_core.slam.mapping import Keyframe, Mapper
-from gassidy_core.slam.tracking import PhaseResult, Tracker, make_tracking_frame
+from gassidy_core.slam.tracking import PhaseResult, Tracker, make_tracking_frame, resize_ids
 
 log = logging.getLogger("gassidy.slam")
 
@@ -82,14 +82,11 @@ def uncovered_share(alpha: torch.Tensor, observed_depth: torch.Tensor, id_image:
     it (nearest). Pixels of excluded objects do not count: no keyframe can seed the map
     there, so counting them asked for a keyframe on every frame while a person stood in
     front of a surface the map had not seen. 0 when no pixel counts or shapes disagree."""
-    import cv2
-
     if observed_depth.shape != alpha.shape:
         return 0.0
     counted = observed_depth > 0
     if excluded:
-        ids_small = cv2.resize(np.asarray(id_image, np.int32), (alpha.shape[1], alpha.shape[0]),
-                               interpolation=cv2.INTER_NEAREST)
+        ids_small = resize_ids(id_image, alpha.shape[1], alpha.shape[0])
         counted &= ~torch.as_tensor(np.isin(ids_small, sorted(excluded)))
     if not bool(counted.any()):
         return 0.0
@@ -469,9 +466,8 @@ class SlamSystem:
                 self.bus.publish(self.map_snapshot(frame.index, excluded))
 
         if moved_on and not kdec.is_keyframe and cfg.mapping.prune_moved_on:
-            # An excluded object judged dynamic again has moved on from its Gaussians (those
-            # seeded before it was judged dynamic, or its probation copy): they would stand in
-            # the map as ghosts until the next keyframe, which re-seeds it (and prunes them).
+            # An excluded object judged dynamic again has moved on from its probation copy: it
+            # would stand in the map as a ghost until the next keyframe, which re-seeds it.
             self.gaussians.prune(self.gaussians.select_objects(moved_on))
 
         objects = []

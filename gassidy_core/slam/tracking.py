@@ -49,6 +49,13 @@ class TrackingFrame:
     id_image: Tensor | None = None  # [H, W] int64 ids at this resolution (-1 = unusable)
 
 
+def resize_ids(id_image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """An instance-id image [H, W] at another size (nearest, so ids stay integers), int32."""
+    import cv2
+
+    return cv2.resize(np.asarray(id_image, np.int32), (width, height), interpolation=cv2.INTER_NEAREST)
+
+
 def make_tracking_frame(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.ndarray, object_ids: list[int],
                         intrinsics: Intrinsics, lam: float, scale: float) -> TrackingFrame:
     """Downscale a frame for tracking (area for colour; block means of agreeing valid
@@ -61,7 +68,7 @@ def make_tracking_frame(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.nd
     if (w, h) != (intrinsics.width, intrinsics.height):
         rgb_u8 = cv2.resize(rgb_u8, (w, h), interpolation=cv2.INTER_AREA)
         depth_m = downscale_depth(depth_m, w, h)
-        id_image = cv2.resize(id_image.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+        id_image = resize_ids(id_image, w, h)
         intrinsics = intrinsics.scaled(w, h)
     ids_t = torch.as_tensor(id_image.astype(np.int64))
     return TrackingFrame(
