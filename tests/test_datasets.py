@@ -263,6 +263,41 @@ def test_fr1_undistorts_rgb_and_depth(tmp_path):
     assert xs.mean() == pytest.approx(80.0, abs=1.0) and ys.mean() == pytest.approx(70.0, abs=1.0)
 
 
+@pytest.mark.parametrize("size", [None, (320, 240)])
+def test_fr1_mask_of_the_raw_image_is_undistorted_with_the_frame(tmp_path, size):
+    """A mask folder holds masks of the raw (distorted) images; on a distorted camera the
+    mask must move with the pixels, or objects near the border are off by pixels."""
+    from gassidy_core.segmentation.mask_folder import MaskFolderSegmenter, MaskFolderWriter
+    from gassidy_core.segmentation.base import Instance
+
+    k = TUM_INTRINSICS["freiburg1"]
+    und_xy = (60.0, 50.0)                               # near a corner: the lens moves it most
+    ray = np.array([[(und_xy[0] - k.cx) / k.fx, (und_xy[1] - k.cy) / k.fy, 1.0]])
+    dist_xy, _ = cv2.projectPoints(ray, np.zeros(3), np.zeros(3), k.K, np.array(k.distortion))
+    u, v = np.round(dist_xy[0, 0]).astype(int)
+    assert abs(u - und_xy[0]) + abs(v - und_xy[1]) > 5     # the lens really moves it here
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    rgb[v - 6:v + 7, u - 6:u + 7] = 255
+    ts = stamps(1)
+    root = make_seq(tmp_path / "rgbd_dataset_freiburg1_desk", ts, ts, size=(640, 480),
+                    intrinsics=None, rgb_img=rgb)
+    raw_mask = np.zeros((480, 640), bool)
+    raw_mask[v - 6:v + 7, u - 6:u + 7] = True            # the square where the raw image has it
+    with MaskFolderWriter(root / "masks") as w:
+        w.write(f"{ts[0]:.6f}", [Instance(id=1, class_name="person", score=1.0, mask=raw_mask)], shape=(480, 640))
+    opts = {} if size is None else {"width": size[0], "height": size[1]}
+    f = TUMDataset(root, **opts)[0]
+    (inst,) = MaskFolderSegmenter(root / "masks", resize_to_frame=size is not None).segment(f)
+    scale = 1.0 if size is None else size[0] / 640
+    ys, xs = np.nonzero(inst.mask)
+    # the mask's centre is where the pinhole model puts the square (cv2.projectPoints above)
+    assert xs.mean() == pytest.approx((und_xy[0] + 0.5) * scale - 0.5, abs=1.0)
+    assert ys.mean() == pytest.approx((und_xy[1] + 0.5) * scale - 0.5, abs=1.0)
+    bright = f.rgb[..., 0] > 128
+    iou = (bright & inst.mask).sum() / (bright | inst.mask).sum()
+    assert iou > 0.6, iou                               # and it covers the square in the frame (the raw mask: 0.12)
+
+
 def test_intrinsics_by_folder_name():
     from gassidy_core.data.tum import tum_intrinsics_for
     assert tum_intrinsics_for("rgbd_dataset_freiburg2_xyz").fx == 520.9

@@ -1,6 +1,7 @@
 """The one record a dataset hands to the rest of the pipeline."""
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,6 +17,10 @@ class Frame:
     ``rgb``: uint8 [H, W, 3] (RGB order). ``depth_m``: float32 [H, W] metres, 0 = invalid
     (NaN in the source is turned into 0 by the loaders). ``gt_pose_c2w``: float64 [4, 4]
     camera-to-world ground truth, or None when the sequence has none for this frame.
+    ``undistort_labels``: for a distorted camera, maps a label image of the raw (distorted)
+    source image onto the undistorted source geometry, nearest-neighbour — mask folders hold
+    masks of the raw images (`gassidy segment` reads the files as they are); an image of
+    another size comes back unchanged. None when the camera has no distortion.
     """
 
     index: int                     # position in the processed sequence (after start/stride)
@@ -27,6 +32,7 @@ class Frame:
     rgb_path: Path | None = None   # source file, used to find its mask (masks/<stem>.png)
     depth_path: Path | None = None
     extras: dict = field(default_factory=dict)
+    undistort_labels: Callable[[np.ndarray], np.ndarray] | None = None
 
     @property
     def stem(self) -> str:

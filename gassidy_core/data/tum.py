@@ -520,6 +520,16 @@ class TUMDataset(Dataset):
                 k.K, np.array(k.distortion), None, k.K, (k.width, k.height), cv2.CV_32FC1)
         return self._maps
 
+    def _undistort_labels(self, labels: np.ndarray) -> np.ndarray:
+        """A label image of the raw (distorted) rgb in the undistorted frames' geometry;
+        one of another size than the raw images is returned as it is (the mask reader then
+        checks it against the frame)."""
+        k = self.raw_intrinsics
+        if labels.shape[:2] != (k.height, k.width):
+            return labels
+        mx, my = self._undistort_maps()
+        return cv2.remap(labels, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
     def _load_raw(self, raw_index: int) -> Frame:
         rec = self.records[raw_index]
         rgb = read_rgb(rec.rgb_path)
@@ -538,7 +548,8 @@ class TUMDataset(Dataset):
         return Frame(index=raw_index, timestamp=rec.t_rgb, rgb=rgb, depth_m=depth,
                      intrinsics=self.source_intrinsics, gt_pose_c2w=self.gt_pose_at(rec.t_rgb),
                      rgb_path=rec.rgb_path, depth_path=rec.depth_path,
-                     extras={"depth_timestamp": rec.t_depth, "raw_index": raw_index})
+                     extras={"depth_timestamp": rec.t_depth, "raw_index": raw_index},
+                     undistort_labels=self._undistort_labels if k.has_distortion else None)
 
     def __iter__(self):
         for i in range(len(self)):

@@ -122,6 +122,9 @@ class MaskFolderSegmenter(Segmenter):
         if not path.is_file():
             return []
         labels = read_label_png(path)
+        if frame.undistort_labels is not None:
+            # masks of the raw images, frames undistorted: move the masks with the pixels
+            labels = frame.undistort_labels(labels)
         h, w = frame.rgb.shape[:2]
         if labels.shape != (h, w):
             if not self.resize_to_frame:
