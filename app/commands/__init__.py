@@ -12,4 +12,5 @@ COMMAND_MODULES = [
     "app.commands.run",
     "app.commands.bench",
     "app.commands.sweep",
+    "app.commands.download",
 ]

@@ -1,6 +1,10 @@
 """Short dataset names (``tum/walk_xyz``, ``bonn/balloon``) -> official folders under a data
 root, and :func:`open_dataset`, which picks the loader.
 
+A TUM / BONN sequence may also be named by its official folder name (``rgbd_bonn_crowd``,
+also as ``bonn/rgbd_bonn_crowd``); ``gassidy download`` (gassidy_core/data/download.py)
+fetches any of them.
+
 Data root: the ``data_root`` argument, else ``$GASSIDY_DATA``, else ``./data``. A sequence
 folder is looked for as ``<root>/<folder>`` and as ``<root>/tum/<folder>`` (or
 ``<root>/bonn/<folder>``), so both a flat download directory and one sorted by dataset work.
@@ -17,23 +21,31 @@ from gassidy_core.data.base import Dataset
 from gassidy_core.data.bonn import BONN_DOWNLOAD_URL, BonnDataset
 from gassidy_core.data.tum import TUM_DOWNLOAD_URL, TUMDataset, missing_folder_error
 
+# Every TUM RGB-D benchmark sequence (the download page's lists, without the calibration,
+# validation and secret test recordings): tum/fr<N>_<rest of the official name>.
+_TUM_OFFICIAL = {
+    1: ("360", "floor", "desk", "desk2", "room", "rpy", "xyz", "plant", "teddy"),
+    2: ("xyz", "rpy", "360_hemisphere", "360_kidnap", "desk", "desk_with_person", "large_no_loop",
+        "large_with_loop", "pioneer_360", "pioneer_slam", "pioneer_slam2", "pioneer_slam3", "coke",
+        "dishes", "flowerbouquet", "flowerbouquet_brownbackground", "metallic_sphere", "metallic_sphere2"),
+    3: ("long_office_household", "nostructure_notexture_far", "nostructure_notexture_near_withloop",
+        "nostructure_texture_far", "nostructure_texture_near_withloop", "structure_notexture_far",
+        "structure_notexture_near", "structure_texture_far", "structure_texture_near",
+        "sitting_static", "sitting_xyz", "sitting_halfsphere", "sitting_rpy",
+        "walking_static", "walking_xyz", "walking_halfsphere", "walking_rpy",
+        "cabinet", "large_cabinet", "teddy"),
+}
 _TUM = {
-    # dynamic fr3 sequences
+    # dynamic fr3 sequences, short
     "walk_static": "walking_static", "walk_xyz": "walking_xyz",
     "walk_half": "walking_halfsphere", "walk_rpy": "walking_rpy",
     "sit_static": "sitting_static", "sit_xyz": "sitting_xyz",
     "sit_half": "sitting_halfsphere", "sit_rpy": "sitting_rpy",
+    "fr3_office": "long_office_household",
 }
 TUM_SEQUENCES = {f"tum/{k}": f"rgbd_dataset_freiburg3_{v}" for k, v in _TUM.items()}
-TUM_SEQUENCES.update({
-    # static references
-    "tum/fr1_desk": "rgbd_dataset_freiburg1_desk",
-    "tum/fr1_xyz": "rgbd_dataset_freiburg1_xyz",
-    "tum/fr1_room": "rgbd_dataset_freiburg1_room",
-    "tum/fr1_rpy": "rgbd_dataset_freiburg1_rpy",
-    "tum/fr2_xyz": "rgbd_dataset_freiburg2_xyz",
-    "tum/fr3_office": "rgbd_dataset_freiburg3_long_office_household",
-})
+TUM_SEQUENCES.update({f"tum/fr{n}_{rest}": f"rgbd_dataset_freiburg{n}_{rest}"
+                      for n, names in _TUM_OFFICIAL.items() for rest in names})
 
 # BONN folder names as published (rgbd_bonn_<sequence>); short aliases first, then every
 # official sequence name also accepted as is (bonn/person_tracking2 ...).
@@ -55,6 +67,8 @@ BONN_SEQUENCES = {f"bonn/{k}": f"rgbd_bonn_{v}" for k, v in _BONN_ALIASES.items(
 BONN_SEQUENCES.update({f"bonn/{v}": f"rgbd_bonn_{v}" for v in _BONN_OFFICIAL})
 
 SEQUENCES: dict[str, str] = {**TUM_SEQUENCES, **BONN_SEQUENCES}
+# official folder -> its first (preferred) short name: tum/walk_xyz before tum/fr3_walking_xyz
+_FOLDERS: dict[str, str] = {folder: short for short, folder in reversed(SEQUENCES.items())}
 
 # Other loaders (e.g. the built-in synthetic scene) can claim a name prefix here:
 # register_loader("synthetic", lambda name, data_root, **options: SyntheticDataset(...)).
@@ -81,15 +95,35 @@ def _is_bonn(path: Path) -> bool:
     return "bonn" in path.name.lower() and (not path.is_dir() or find_intrinsics_file(path) is None)
 
 
+def sequence_folder(name: str | Path) -> str | None:
+    """The official folder name of a TUM / BONN sequence given by short name (``tum/walk_xyz``),
+    official folder name (``rgbd_bonn_crowd``) or both (``bonn/rgbd_bonn_crowd``); None for
+    anything else (a path, a synthetic name), so callers can tell a downloadable name apart."""
+    text = str(name).strip().rstrip("/")
+    if text in SEQUENCES:
+        return SEQUENCES[text]
+    prefix, _, rest = text.rpartition("/")
+    short = _FOLDERS.get(rest)
+    if short is not None and (not prefix or short.startswith(prefix + "/")):
+        return rest
+    return None
+
+
+def short_name(folder: str) -> str | None:
+    """The preferred short name of an official folder (the first one listed), else None."""
+    return _FOLDERS.get(folder)
+
+
 def resolve(name_or_path: str | Path, data_root: str | Path | None = None) -> Path:
     """Folder of a short name, an official folder name under the data root, or a path.
-    DatasetError (naming every path looked at, the layout and the download page) if absent."""
+    DatasetError (naming every path looked at, the layout, the download page and, for a
+    registry sequence, the exact ``gassidy download`` command) if absent."""
     text = str(name_or_path)
     root = default_data_root(data_root)
     prefix = text.split("/", 1)[0]
-    if text in SEQUENCES:
-        folder = SEQUENCES[text]
-        candidates = [root / folder, root / prefix / folder]
+    folder = sequence_folder(text)
+    if folder is not None and "/" in text:     # tum/walk_xyz, bonn/rgbd_bonn_crowd
+        candidates = [root / folder, root / prefix / folder] + ([] if text in SEQUENCES else [Path(text)])
     elif prefix in ("tum", "bonn") and not Path(text).exists():
         known = sorted(k for k in SEQUENCES if k.startswith(prefix + "/"))
         raise DatasetError(f"unknown dataset name {text!r}; known {prefix} names: {', '.join(known)}")
@@ -105,6 +139,10 @@ def resolve(name_or_path: str | Path, data_root: str | Path | None = None) -> Pa
     if len(candidates) > 1:
         looked = ", ".join(str(c) for c in candidates)
         err = DatasetError(f"{err} (looked at: {looked}; data root from data_root, $GASSIDY_DATA or ./data)")
+    if folder is not None:
+        from gassidy_core.data.download import download_command
+        err = DatasetError(f"{err}. To fetch it, run: {download_command(text, root)} "
+                           "(or add --download to gassidy run / gassidy-viewer)")
     raise err
 
 
