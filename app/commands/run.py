@@ -3,6 +3,7 @@
     gassidy run --dataset synthetic/walking --frames 60 --out runs/walking
     gassidy run --path data/rgbd_dataset_freiburg3_walking_xyz --masks masks/ --out runs/wxyz
     gassidy run --dataset tum/walk_xyz --baseline --set tracking.coarse_iters=20 --out runs/base
+    gassidy run --dataset bonn/crowd --download --out runs/crowd     # fetches it first if missing
 
 Exit codes: 0 done, 2 bad input (printed by app/cli.py as one line), 130 interrupted
 (Ctrl-C), 143 terminated (SIGTERM, as cluster schedulers stop jobs). Either signal ends
@@ -19,7 +20,8 @@ import threading
 from contextlib import contextmanager
 
 from app.commands.config_args import add_config_args, config_from_args
-from app.commands.source_args import add_shortcut_args, add_source_args, resolved_config_args
+from app.commands.source_args import (
+    add_shortcut_args, add_source_args, download_if_asked, resolved_config_args, source_opener)
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -51,14 +53,14 @@ def _resolved_args(args: argparse.Namespace) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     from gassidy_core.slam.control import RunControl
-    from gassidy_core.slam.pipeline import dataset_from_config, default_segmenter, run_sequence
+    from gassidy_core.slam.pipeline import run_sequence
 
     cfg = config_from_args(_resolved_args(args))      # bad keys / values: before any output
-    dataset = dataset_from_config(args.path or args.dataset, cfg, args.data_root, is_path=args.path is not None)
-    segmenter = default_segmenter(dataset, args.masks, args.seg_model)
-    if segmenter is None and cfg.slam.dynamic:
-        print(f"gassidy run: note: no masks for {dataset.name} (no --masks, --seg-model or masks/ folder); "
-              "every frame is processed with no objects", file=sys.stderr)
+    download_if_asked(args)                           # --download: fetch a missing TUM / BONN sequence
+    # The default segmenter (--seg-model auto) may segment the sequence once here; it
+    # prints where the objects come from, or a warning with the fix when there are none.
+    dataset, segmenter = source_opener(args.path or args.dataset, args.path is not None, args.data_root,
+                                       args.masks, args.seg_model, progress_bar=not args.quiet)(cfg)
     control = RunControl()
     try:
         with _stop_on_signals(control) as received:

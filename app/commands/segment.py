@@ -1,86 +1,34 @@
 """`gassidy segment`: run a segmenter over a sequence once and write its mask folder
-(masks/<rgb stem>.png + masks/instances.json), which later runs read with --masks."""
+(masks/<rgb stem>.png + masks/instances.json), which later runs of that sequence use
+by themselves (or read with --masks). ``--seg-model auto`` takes the model the default
+segmenter would find (gassidy_core/segmentation/models.py)."""
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from gassidy_core.camera import Intrinsics
-from gassidy_core.data.frame import Frame
-from gassidy_core.errors import DatasetError, GassidyError, SegmentationError
+from gassidy_core.errors import GassidyError, SegmentationError
+# The image listing and the frame loop live in the core: the default segmenter's
+# ahead-of-SLAM pass runs the same loop (gassidy_core/segmentation/mask_cache.py).
+from gassidy_core.segmentation.precompute import RGB_LAYOUT as _LAYOUT
+from gassidy_core.segmentation.precompute import list_rgb_images, segment_images
 
-_LAYOUT = (
-    "expected DIR/rgb.txt (TUM: '<timestamp> <relative image path>' per line, '#' comments) "
-    "or a folder DIR/rgb/ of PNG images"
-)
-
-
-def list_rgb_images(root: Path) -> list[tuple[float | None, Path]]:
-    """(timestamp or None, path) of the sequence's rgb images, in order."""
-    if not root.is_dir():
-        raise DatasetError(f"sequence folder {root} does not exist; {_LAYOUT}")
-    index = root / "rgb.txt"
-    items: list[tuple[float | None, Path]] = []
-    if index.is_file():
-        for lineno, line in enumerate(index.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.split()
-            if len(parts) < 2:
-                raise DatasetError(f"{index}:{lineno}: expected '<timestamp> <image path>', got {line!r}")
-            try:
-                ts = float(parts[0])
-            except ValueError:
-                raise DatasetError(f"{index}:{lineno}: timestamp {parts[0]!r} is not a number") from None
-            items.append((ts, root / parts[1]))
-        if not items:
-            raise DatasetError(f"{index} lists no images; {_LAYOUT}")
-        return items
-    folder = root / "rgb"
-    pngs = sorted(folder.glob("*.png")) if folder.is_dir() else []
-    if not pngs:
-        raise DatasetError(f"{root}: no rgb.txt and no PNG images in {folder}; {_LAYOUT}")
-    for p in pngs:
-        try:
-            ts: float | None = float(p.stem)
-        except ValueError:
-            ts = None
-        items.append((ts, p))
-    return items
-
-
-def _load_frame(index: int, ts: float | None, path: Path) -> Frame:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise DatasetError(f"{path}: cannot read the rgb image (missing, empty or corrupt)")
-    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    h, w = rgb.shape[:2]
-    # Segmenters use only rgb and the file stem; the camera here is a placeholder.
-    intr = Intrinsics(fx=float(max(w, h)), fy=float(max(w, h)), cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
-    return Frame(
-        index=index,
-        timestamp=float(ts if ts is not None else index),
-        rgb=rgb,
-        depth_m=np.zeros((h, w), dtype=np.float32),
-        intrinsics=intr,
-        rgb_path=path,
-    )
+__all__ = ["list_rgb_images", "register", "run"]
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
+    from gassidy_core.segmentation.mask_cache import RECORD_FILE
     from gassidy_core.segmentation.mask_folder import INSTANCES_FILE
 
     if not out.exists():
         return
     if not out.is_dir():
         raise SegmentationError(f"output {out} exists and is not a folder")
-    old = sorted(out.glob("*.png")) + ([out / INSTANCES_FILE] if (out / INSTANCES_FILE).exists() else [])
+    # A default-segmenter cache's record goes too: the folder is then the user's masks.
+    old = sorted(out.glob("*.png")) + [out / n for n in (INSTANCES_FILE, RECORD_FILE) if (out / n).exists()]
     if not old:
         return
     if not overwrite:
@@ -92,43 +40,62 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
         p.unlink()
 
 
+def _model_path(seg_model: str, sequence_root: Path) -> str:
+    """``auto``: the model the default segmenter would use (GassidyError naming the places
+    looked at when there is none); anything else as given."""
+    from gassidy_core.segmentation.auto import AUTO, resolve_auto_model
+
+    if seg_model.strip().lower() != AUTO:
+        return seg_model
+    path, why = resolve_auto_model(sequence_root)
+    if path is None:
+        raise SegmentationError(why)
+    return str(path)
+
+
+def _default_out(root: Path) -> Path:
+    """DIR/masks, or the sequence's folder in the user cache when DIR is read-only (where
+    ``--seg-model auto`` runs look for it too)."""
+    from gassidy_core.segmentation.auto import MASKS_DIR
+    from gassidy_core.segmentation.mask_cache import folder_writable, user_cache_dir
+
+    if folder_writable(root):
+        return root / MASKS_DIR
+    out = user_cache_dir(root)
+    print(f"segment: {root} is read-only; writing the masks to {out} (runs find them there)", flush=True)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     from gassidy_core.segmentation.factory import make_segmenter
-    from gassidy_core.segmentation.mask_folder import MaskFolderWriter
 
     try:
         root = Path(args.path)
         items = list_rgb_images(root)
         if args.limit:
             items = items[: args.limit]
-        out = Path(args.out) if args.out else root / "masks"
+        out = Path(args.out) if args.out else _default_out(root)
+        model = _model_path(args.seg_model, root)
         segmenter = make_segmenter(
-            args.seg_model, None, classes=args.classes, conf=args.conf, iou=args.iou,
+            model, None, classes=args.classes, conf=args.conf, iou=args.iou,
             threads=args.threads, max_age=args.max_age,
         )
         _prepare_out(out, args.overwrite)
-        times: list[float] = []
-        n_inst = 0
         step = max(1, len(items) // 10)
-        print(f"segment: {len(items)} frames from {root} with {args.seg_model} -> {out}", flush=True)
+        print(f"segment: {len(items)} frames from {root} with {model} -> {out}", flush=True)
+
+        def report(done: int, total: int, n_inst: int) -> None:
+            if done % step == 0 or done == total:
+                print(f"  {done}/{total} frames, {n_inst} instances", flush=True)
+
         try:
-            with MaskFolderWriter(out) as writer:
-                for i, (ts, path) in enumerate(items):
-                    frame = _load_frame(i, ts, path)
-                    t0 = time.perf_counter()
-                    instances = segmenter.segment(frame)
-                    times.append(time.perf_counter() - t0)
-                    n_inst += len(instances)
-                    writer.write(frame.stem, instances, shape=frame.rgb.shape[:2])
-                    if (i + 1) % step == 0 or i + 1 == len(items):
-                        print(f"  {i + 1}/{len(items)} frames, {n_inst} instances", flush=True)
+            stats = segment_images(segmenter, items, out, on_frame=report)
         finally:
             segmenter.close()
-        ms = np.array(times) * 1000.0
-        n_obj = len(writer.classes)
+        ms = np.array(stats.seconds) * 1000.0
         print(
-            f"wrote {len(items)} masks and {out / 'instances.json'} ({n_obj} objects: "
-            f"{_summary(writer.classes)}); per-frame segmentation time: median {np.median(ms):.1f} ms, "
+            f"wrote {len(items)} masks and {out / 'instances.json'} ({len(stats.classes)} objects: "
+            f"{_summary(stats.classes)}); per-frame segmentation time: median {np.median(ms):.1f} ms, "
             f"mean {ms.mean():.1f} ms"
         )
         return 0
@@ -156,8 +123,12 @@ def register(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--path", required=True, metavar="DIR", help="sequence folder (rgb.txt or rgb/*.png)")
     p.add_argument("--seg-model", required=True, metavar="FILE",
-                   help="*.tflite (LiteRT: pip install ai-edge-litert) or *.pt/*.onnx (ultralytics); never downloaded")
-    p.add_argument("--out", metavar="DIR", default=None, help="mask folder to write (default: DIR/masks)")
+                   help="*.tflite (LiteRT: pip install ai-edge-litert) or *.pt/*.onnx (ultralytics), or auto: "
+                        "the model the default segmenter finds ($GASSIDY_MODELS, ~/.cache/gassidy/models/, "
+                        "ultralytics' weights)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="mask folder to write (default: DIR/masks, or ~/.cache/gassidy/masks/<name>-<hash>/ "
+                        "when DIR is read-only; runs look in both)")
     p.add_argument("--classes", metavar="NAMES", default=None, help="comma-separated class names to keep, e.g. person,chair (default: all)")
     p.add_argument("--conf", type=float, default=0.25, help="detection confidence threshold (default 0.25)")
     p.add_argument("--iou", type=float, default=0.45, help="NMS IoU threshold (default 0.45)")

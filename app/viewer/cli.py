@@ -14,7 +14,8 @@ import sys
 import time
 
 from app.commands.config_args import add_config_args, config_from_args
-from app.commands.source_args import add_shortcut_args, add_source_args, resolved_config_args, source_opener
+from app.commands.source_args import (
+    add_shortcut_args, add_source_args, download_if_asked, resolved_config_args, source_opener)
 
 __all__ = ["main", "build_parser", "build_viewer", "viewer_config", "SYNTHETIC_DEFAULT", "SYNTHETIC_SETS"]
 
@@ -64,6 +65,7 @@ def build_viewer(args: argparse.Namespace):
     from app.viewer.session import SlamSession
 
     cfg, source, _ = viewer_config(args)
+    download_if_asked(args, source)          # --download: fetch a missing TUM / BONN sequence first
     open_source = source_opener(source, args.path is not None, args.data_root, args.masks, args.seg_model)
     inbox, history = EventInbox(), RunHistory()
     session = SlamSession(cfg, open_source, args.out, inbox, thumbnail_width=args.thumbnail_width,
@@ -82,15 +84,22 @@ def main(argv: list[str] | None = None) -> int:
     except GassidyError as exc:
         print(f"gassidy-viewer: error: {exc}", file=sys.stderr)
         return 2
+    # The address first: opening the input may segment the sequence ahead of SLAM (seconds
+    # to minutes), and the page shows that pass's progress meanwhile.
+    viewer.start_updates()
+    shown_host = "localhost" if args.host in ("127.0.0.1", "localhost") else args.host
+    print(f"gassidy-viewer: open http://{shown_host}:{viewer.port} (outputs in {args.out}; Ctrl-C to stop)",
+          flush=True)
     try:
-        viewer.start()
+        viewer.session.start()
     except GassidyError as exc:
         viewer.close()
         print(f"gassidy-viewer: error: {exc}", file=sys.stderr)
         return 2
-    shown_host = "localhost" if args.host in ("127.0.0.1", "localhost") else args.host
-    print(f"gassidy-viewer: open http://{shown_host}:{viewer.port} (outputs in {args.out}; Ctrl-C to stop)",
-          flush=True)
+    except KeyboardInterrupt:
+        viewer.close()
+        print("gassidy-viewer: stopped before the run started", file=sys.stderr)
+        return 130
     try:
         while True:
             time.sleep(0.2)

@@ -66,8 +66,14 @@ class LiveViewer:
         return int(self.server.get_port())
 
     def start(self) -> None:
-        self._thread.start()
+        self.start_updates()
         self.session.start()
+
+    def start_updates(self) -> None:
+        """The browser side alone: the update thread (the server is up since __init__).
+        ``session.start()`` may then take a while (a segmentation pass ahead of SLAM) while
+        the page already shows its progress."""
+        self._thread.start()
 
     def close(self, join_timeout_s: float = 60.0) -> None:
         """Stop the run (its outputs are closed by run_sequence), then the GUI thread and
@@ -170,10 +176,14 @@ class LiveViewer:
             self.map_throttle.done()
             self._map_dirty = False
             self.map_uploads += 1
+        self.panels.set_banner(self.session.segmentation)
         self.panels.set_status(status_markdown(h, shown=rec, state=self.state(), error=self.session.error))
 
     def state(self) -> str:
         h = self.history
+        preparing = self.session.preparing   # the opener's segmentation pass, ahead of SLAM
+        if preparing:
+            return preparing
         if h.finished is not None and not self.session.running:
             if h.finished.error or self.session.error:
                 return "failed"

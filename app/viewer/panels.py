@@ -21,12 +21,27 @@ from gassidy_core.errors import ConfigError
 if TYPE_CHECKING:  # pragma: no cover
     from app.viewer.live import LiveViewer
 
-__all__ = ["Panels", "THETA_LABEL"]
+__all__ = ["Panels", "THETA_LABEL", "segmentation_banner"]
 
 log = logging.getLogger("gassidy.viewer")
 
 THETA_LABEL = "θ (dynamic threshold)"
 _BLANK = np.full((60, 80, 3), 40, np.uint8)
+
+
+def segmentation_banner(choice: Any) -> str:
+    """The banner at the top of the panel from the session's SegmentationChoice: a warning
+    with the fix command when a run has no objects though nobody declined them, else a
+    muted line saying where the objects come from ("" when nothing is known)."""
+    if choice is None:
+        return ""
+    if choice.warning:
+        lines = [f"<span style='color:#e65a1e'>⚠ **objects: {choice.detail}**</span>"]
+        if choice.fix:
+            lines.append(f"Fix: `{choice.fix}`")
+        lines.append(f"<span style='font-size:0.85em'>{choice.warning}</span>")
+        return "  \n".join(lines)
+    return f"<span style='color:#888888'>objects: {choice.detail}</span>"
 
 
 def _side_by_side(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray:
@@ -48,6 +63,9 @@ class Panels:
         gui = server.gui
         cfg = app.session.current_config()
         self._status_text = ""
+        self._banner_text = ""
+        self._warned = ""                       # the warning the clients were last notified of
+        self.banner = gui.add_markdown("")      # where the objects come from; a warning when nowhere
         self.status = gui.add_markdown("starting…")
         self.message = gui.add_markdown("")
 
@@ -97,6 +115,7 @@ class Panels:
                                     ("decisions", "Export decision log"))}
             self.export_message = gui.add_markdown(f"writes into `{app.session.out_dir / 'export'}`")
         self._wire()
+        server.on_client_connect(self._greet)
 
     # ------------------------------------------------------------------ callbacks
 
@@ -196,6 +215,29 @@ class Panels:
 
     def inform(self, text: str) -> None:
         self.message.content = text
+
+    def set_banner(self, choice: Any) -> None:
+        """Show the session's segmentation choice; a new warning is also a notification to
+        every connected client (one connecting later gets it from :meth:`_greet`)."""
+        text = segmentation_banner(choice)
+        if text != self._banner_text:
+            self._banner_text = text
+            self.banner.content = text
+        warning = getattr(choice, "warning", "") or ""
+        if warning and warning != self._warned:
+            self._warned = warning
+            for client in self.server.get_clients().values():
+                self._notify(client, choice)
+
+    def _greet(self, client) -> None:
+        choice = self.app.session.segmentation
+        if getattr(choice, "warning", ""):
+            self._notify(client, choice)
+
+    @staticmethod
+    def _notify(client, choice) -> None:
+        body = f"objects: {choice.detail}. Fix: {choice.fix}" if choice.fix else f"objects: {choice.detail}"
+        client.add_notification("No object masks", body, color="yellow", with_close_button=True)
 
     # ------------------------------------------------------------------ content
 

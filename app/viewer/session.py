@@ -26,6 +26,8 @@ __all__ = ["SlamSession", "OpenSource", "RunFn"]
 log = logging.getLogger("gassidy.viewer")
 
 #: cfg -> (dataset, segmenter or None): opens the input of one run (app/commands/source_args.py).
+#: An opener may also offer ``choice`` (where the objects come from, read after each call)
+#: and a settable ``progress(done, total)`` (its segmentation pass), as SourceOpener does.
 OpenSource = Callable[[GassidyConfig], tuple[Any, Any]]
 #: run_sequence's signature (tests pass a stand-in).
 RunFn = Callable[..., Any]
@@ -54,6 +56,13 @@ class SlamSession:
         self.runs_started = 0
         self.error: str | None = None       # the last run's error message, shown in the status line
         self.summary: Any = None            # the last run's RunSummary
+        #: Where the current run's objects come from (a SegmentationChoice, or None when the
+        #: opener does not say): the viewer shows its warning as a banner.
+        self.segmentation: Any = None
+        #: "segmenting frame i / N" while the opener segments the sequence ahead of SLAM.
+        self.preparing: str | None = None
+        if hasattr(open_source, "progress"):
+            open_source.progress = self._preparation_progress
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -61,7 +70,11 @@ class SlamSession:
         """Open the input and start a run in a new thread. Input errors (bad path, bad
         mask folder) raise GassidyError here, in the caller, before any thread exists."""
         cfg = cfg or self.base_cfg
-        dataset, segmenter = self.open_source(cfg)
+        try:
+            dataset, segmenter = self.open_source(cfg)
+        finally:
+            self.preparing = None
+        self.segmentation = getattr(self.open_source, "choice", None)
         with self._lock:
             if self._thread is not None and self._thread.is_alive():
                 if segmenter is not None:
@@ -97,6 +110,9 @@ class SlamSession:
                     segmenter.close()
                 except Exception:  # noqa: BLE001
                     log.exception("closing the segmenter failed")
+
+    def _preparation_progress(self, done: int, total: int) -> None:
+        self.preparing = f"segmenting frame {done} / {total}"
 
     def stop(self, join_timeout_s: float = 60.0) -> bool:
         """Ask the run to end after its current frame and wait for it (outputs closed by

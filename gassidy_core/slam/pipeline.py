@@ -43,7 +43,7 @@ __all__ = [
 log = logging.getLogger("gassidy.pipeline")
 
 LABELS_FILE = "labels.json"
-MASKS_DIR = "masks"
+MASKS_DIR = "masks"  # the sequence folder's mask folder (gassidy_core.segmentation.auto.MASKS_DIR)
 _DEFAULT_DEPTH_SCALE = 5000.0  # data.depth_scale's default: the loaders' own choice stands
 
 
@@ -109,23 +109,20 @@ def dataset_from_config(name_or_path: str | Path, cfg: GassidyConfig, data_root:
 
 def default_segmenter(dataset: Dataset, masks: str | Path | None = None, seg_model: str | None = None,
                       **options) -> Segmenter | None:
-    """``--masks`` / ``--seg-model`` if given; else the synthetic scene's ground truth for a
-    synthetic dataset, else the sequence folder's ``masks/`` when it has one, else None
-    (every frame without objects). Masks are resized to the frame when the dataset is
-    processed at another resolution than its images."""
-    from gassidy_core.segmentation.factory import make_segmenter
+    """The segmenter a run uses: ``--masks`` / ``--seg-model`` if given (``none``: no
+    objects); else (``auto``, also ``seg_model`` None) the synthetic scene's ground truth,
+    the sequence folder's ``masks/``, or a YOLO-seg model found in the documented places
+    and run once ahead of SLAM into the mask cache; else None (every frame without
+    objects, with a warning in the log saying where it looked and how to fix it). See
+    :func:`gassidy_core.segmentation.auto.choose_segmenter`, which also returns why (the
+    command line and the viewer show that); this is the same choice for library callers."""
+    from gassidy_core.segmentation.auto import choose_segmenter
 
-    k, src = dataset.intrinsics, dataset.source_intrinsics
-    resize = (k.width, k.height) != (src.width, src.height)
-    if masks or seg_model:
-        return make_segmenter(seg_model, str(masks) if masks else None, resize_masks=resize, **options)
-    if getattr(dataset, "has_masks", False):
-        return make_segmenter("ground_truth", None, **options)
-    root = getattr(dataset, "root", None)
-    if root is not None and (Path(root) / MASKS_DIR).is_dir():
-        log.info("using the mask folder %s", Path(root) / MASKS_DIR)
-        return make_segmenter(None, str(Path(root) / MASKS_DIR), resize_masks=resize, **options)
-    return None
+    segmenter, choice = choose_segmenter(dataset, masks, seg_model, **options)
+    log.info("objects: %s", choice.detail)
+    if choice.warning:
+        log.warning("%s", choice.warning)
+    return segmenter
 
 
 def dataset_labels(dataset: Dataset) -> dict[str, FrameLabels] | None:
