@@ -2,12 +2,17 @@
 download). A tiny synthetic run (64x48, 10 frames) starts paused; the test steps it from
 the page, checks that the θ control, the decisions table and the loss-flow plot exist,
 sets θ through the page and finds it in decisions.jsonl, gets a refusal for an
-out-of-range λ, and closes one of two tabs while the run goes on to its end."""
+out-of-range λ, and closes one of two tabs while the run goes on to its end. A second case
+runs the viewer on a short window of the real BONN crowd slice (skipped without
+../shared)."""
 from __future__ import annotations
 
+import importlib.util
 import re
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
 from fast_settings import FAST
 
@@ -106,3 +111,67 @@ def test_viewer_in_headless_chromium(tmp_path):
     assert k >= 2                                                 # frames 0 and 1 ran before the change
     assert all(r["theta"] == 0.999 for r in records[:k]) and all(r["theta"] == 0.95 for r in records[k:])
     assert all(r["params_changed"] == [] for r in records if r["frame"] != k)
+
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+CROWD = SHARED_DATA / "rgbd_bonn_crowd"
+REAL_FRAMES = 8
+
+
+def _real_missing() -> str | None:
+    if not CROWD.is_dir():
+        return f"the BONN crowd slice is not at {CROWD} (../shared is absent)"
+    if not list((SHARED_DATA.parent / "models").glob("*.tflite")):
+        return f"no YOLO-seg model in {SHARED_DATA.parent / 'models'}"
+    if importlib.util.find_spec("ai_edge_litert") is None:
+        return "the LiteRT runtime is not installed (pip install -e '.[litert]')"
+    return None
+
+
+@pytest.mark.skipif(_real_missing() is not None, reason=f"real-data viewer test skipped: {_real_missing()}")
+def test_viewer_on_the_real_crowd_slice(tmp_path, monkeypatch):
+    """`GASSIDY_DATA=../shared/data gassidy-viewer --dataset bonn/crowd`, no step by hand:
+    the default segmenter finds the shared model beside the data, segments the window
+    ahead of SLAM into the (test-private) cache, and the page shows the people excluded,
+    their loss flows, and no missing-masks banner."""
+    from app.viewer.cli import build_parser, build_viewer
+    from app.viewer.headless import chromium
+    from app.viewer.live import excluded_now
+    from gassidy_core.slam.outputs import read_decisions
+
+    monkeypatch.setenv("GASSIDY_DATA", str(SHARED_DATA))
+    out = tmp_path / "run"
+    argv = ["--dataset", "bonn/crowd", "--set", "data.start=90", "--frames", str(REAL_FRAMES),
+            "--set", "data.width=320", "--set", "data.height=240", "--out", str(out), "--port", "0"]
+    viewer = build_viewer(build_parser().parse_args(argv))
+    viewer.start()
+    try:
+        choice = viewer.session.segmentation
+        assert choice is not None and choice.kind == "cache" and not choice.warning, choice
+        with chromium() as browser:
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.goto(f"http://127.0.0.1:{viewer.port}")
+            page.get_by_text("finished", exact=True).wait_for(timeout=TIMEOUT_MS)
+            time.sleep(1.0)                                   # the last images and table reach the page
+            assert viewer.session.error is None
+            people = page.locator("table tr").filter(has_text="person")
+            assert people.count() >= 1
+            assert people.filter(has_text="excluded").count() >= 1, people.all_inner_texts()
+            assert page.get_by_text("No object masks").count() == 0
+            n_series = page.evaluate(
+                "() => Object.values(window.__viserTestpoints?.uplots ?? {}).map(p => p.chart.series.length)")
+            assert n_series and max(n_series) >= 3, n_series  # x, background and the objects' flows
+            page.screenshot(path=str(tmp_path / "viewer_crowd.png"))
+            # The shown map leaves out the people excluded now, though the only snapshot
+            # may come from a keyframe taken before they were judged dynamic.
+            snap, last = viewer.history.snapshot, viewer.history.frame_at(viewer.history.n_processed - 1)
+            out_now = {o.id for o in last.objects if o.excluded}
+            assert out_now and out_now <= set(excluded_now(snap, last))
+            assert viewer.scene.n_drawn == int((~np.isin(snap.object_ids, sorted(excluded_now(snap, last)))).sum())
+    finally:
+        viewer.close()
+    records = read_decisions(out / "decisions.jsonl").records
+    assert len(records) == REAL_FRAMES
+    last = {o["id"]: o for o in records[-1]["objects"]}
+    assert any(o["class"] == "person" and o["excluded"] for o in last.values()), last
+    assert not any(o["excluded"] for o in last.values() if o["class"] != "person"), last

@@ -335,6 +335,21 @@ def test_throttle():
 # ----------------------------------------------------------------------------- export
 
 
+def test_the_shown_map_hides_objects_excluded_since_its_snapshot():
+    """Snapshots come with keyframes; the exclusions of the newest frame decide what the
+    shown map hides (an object seeded in the first map and excluded one frame later must
+    not stand in the map until the next keyframe)."""
+    from types import SimpleNamespace as NS
+
+    from app.viewer.live import excluded_now
+
+    snap = NS(excluded_ids=[1, 5])
+    last = NS(objects=[NS(id=1, excluded=False), NS(id=3, excluded=True), NS(id=4, excluded=False)])
+    assert excluded_now(snap, last) == {3, 5}        # 1 is back in use, 3 newly out, 5 out of view: still out
+    assert excluded_now(snap, None) == {1, 5}
+    assert excluded_now(None, last) == frozenset()
+
+
 def test_export_writes_copies_and_a_map_from_the_snapshot(tmp_path):
     from gassidy_core.geometry import quat_to_rotmat
     from gassidy_core.ply import load_ply

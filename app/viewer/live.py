@@ -29,6 +29,18 @@ __all__ = ["LiveViewer"]
 log = logging.getLogger("gassidy.viewer")
 
 
+def excluded_now(snapshot, last) -> frozenset[int]:
+    """The objects to treat as excluded in the shown map: those excluded at the newest
+    frame, plus those excluded at the snapshot's frame that the newest frame does not show
+    in use (an object out of view keeps its state)."""
+    if snapshot is None:
+        return frozenset()
+    ids = set(snapshot.excluded_ids)
+    for o in last.objects if last is not None else ():
+        (ids.add if o.excluded else ids.discard)(o.id)
+    return frozenset(ids)
+
+
 class LiveViewer:
     def __init__(self, session: SlamSession, inbox: EventInbox, history: RunHistory, *, host: str = "127.0.0.1",
                  port: int = 8080, max_rate_hz: float = 10.0, map_interval_s: float = 2.0) -> None:
@@ -53,6 +65,7 @@ class LiveViewer:
         self._shown: int | None = None      # history position shown when not following
         self._redraw = False                # the shown frame or a display option changed
         self._map_dirty = False             # a snapshot is waiting for the throttle
+        self._drawn_excluded: frozenset[int] | None = None   # the exclusions the shown map was drawn with
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="gassidy-viewer-update", daemon=True)
@@ -150,6 +163,7 @@ class LiveViewer:
         if "run" in changed:
             self.scene.clear()
             self.map_throttle.reset()
+            self._drawn_excluded = None
             self.panels.reset_controls()
             with self._lock:
                 self._follow, self._shown, self._redraw = True, None, True
@@ -171,8 +185,12 @@ class LiveViewer:
             self.scene.draw_trajectories(h.estimated_positions(), h.gt_positions(last.timestamp))
         if "keyframes" in changed or ("run" in changed and h.keyframe_poses):
             self.scene.draw_keyframes(h.keyframe_poses, h.info.intrinsics)
+        excluded = excluded_now(h.snapshot, h.frame_at(n - 1) if n else None)
+        if h.snapshot is not None and excluded != self._drawn_excluded:
+            self._map_dirty = True          # an object excluded (or back) since the map was drawn
         if self._map_dirty and h.snapshot is not None and (self.map_throttle.due() or "finished" in changed):
-            self.scene.draw_map(h.snapshot)
+            self.scene.draw_map(h.snapshot, excluded)
+            self._drawn_excluded = excluded
             self.map_throttle.done()
             self._map_dirty = False
             self.map_uploads += 1

@@ -129,11 +129,15 @@ class SceneView:
                 pass
         self._map_node, self._map_kind, self.n_drawn, self._gt_node = None, None, 0, None
 
-    def draw_map(self, snapshot) -> None:
-        """Upload the map (callers throttle this: it is the heaviest message)."""
+    def draw_map(self, snapshot, excluded_ids=None) -> None:
+        """Upload the map (callers throttle this: it is the heaviest message).
+        ``excluded_ids``: the objects excluded now (default: those of the snapshot's frame);
+        snapshots come only with keyframes, and an object excluded since must not stand
+        in the shown map until the next one."""
+        excluded = snapshot.excluded_ids if excluded_ids is None else excluded_ids
         means, cov, rgb, opa = map_display_arrays(snapshot.means, snapshot.covariances, snapshot.colors,
                                                   snapshot.opacities, snapshot.object_ids,
-                                                  snapshot.excluded_ids, self.excluded_mode)
+                                                  excluded, self.excluded_mode)
         kind = "points" if len(means) > self.splat_limit else "splats"
         if self._map_node is not None and kind != self._map_kind:
             self._map_node.remove()
