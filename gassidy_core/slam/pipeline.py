@@ -43,7 +43,6 @@ __all__ = [
 log = logging.getLogger("gassidy.pipeline")
 
 LABELS_FILE = "labels.json"
-MASKS_DIR = "masks"  # the sequence folder's mask folder (gassidy_core.segmentation.auto.MASKS_DIR)
 _DEFAULT_DEPTH_SCALE = 5000.0  # data.depth_scale's default: the loaders' own choice stands
 
 
