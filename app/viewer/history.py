@@ -6,8 +6,9 @@ panels and the scene read. Nothing here imports viser, so all of it is tested wi
 browser.
 
 Memory bound. Per processed frame the history keeps a :class:`FrameRecord`: pose, λ, θ,
-counts, timings and every object's decision and loss flow (a few hundred bytes plus
-8 bytes per loss-flow value), for *every* frame of the run, so the frame slider can go
+counts, timings and every object's decision and loss flow (as Python objects about
+1.6 KB plus about 0.45 KB per object, loss flows of ~40 float32 values included:
+2.1 KB a frame with two objects, measured with tracemalloc), for *every* frame of the run, so the frame slider can go
 back to any of them. Images are kept only as small encoded thumbnails: the object-id
 mask as PNG (about 0.5-3 KB at 240 px wide) for the last ``mask_frames`` frames
 (default 5000), the observed RGB, rendered RGB and depth as JPEG (about 5-15 KB each)
