@@ -620,3 +620,15 @@ def test_restart_runs_again_from_frame_0_with_the_parameters_in_force(live_run):
     assert [r["frame"] for r in records] == [r.frame for r in h.frames]
     assert all(r["theta"] == 0.97 for r in records)
     assert "**finished**" in viewer.panels.status.content
+
+
+def test_a_frame_position_out_of_range_shows_the_nearest_processed_frame(live_run):
+    """A number typed into the frame box can merge with the live updates (14 then 2 -> 142):
+    the viewer shows the last processed frame and says so, instead of a frame that is not."""
+    viewer, _ = live_run
+    n = viewer.history.n_processed
+    assert viewer.show_position(142) == n - 1 and viewer.show_position(-3) == 0
+    viewer.flush()
+    assert f"**frame {viewer.history.frame_at(0).frame}**" in viewer.panels.table.content
+    assert viewer.show_position(2) == 2
+    viewer.set_follow(True)

@@ -107,10 +107,14 @@ class LiveViewer:
 
     # ------------------------------------------------------------------ requests from the GUI
 
-    def show_position(self, position: int) -> None:
+    def show_position(self, position: int) -> int:
+        """Show the processed frame at ``position`` (clamped to those processed, e.g. a
+        number typed into the slider's box while it was moving); returns the position shown."""
+        position = min(max(int(position), 0), max(self.history.n_processed - 1, 0))
         with self._lock:
             self._follow, self._shown, self._redraw = False, position, True
         self.wake()
+        return position
 
     def set_follow(self, follow: bool) -> None:
         with self._lock:

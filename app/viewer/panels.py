@@ -178,7 +178,9 @@ class Panels:
         if event.client is None:
             return
         self.follow.value = False
-        self.app.show_position(int(self.frame_slider.value))
+        shown = self.app.show_position(int(self.frame_slider.value))
+        if shown != int(self.frame_slider.value):       # out of range: the box says what is shown
+            self.frame_slider.value = shown
 
     def _follow(self, event) -> None:
         if event.client is None:
