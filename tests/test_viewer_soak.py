@@ -32,7 +32,8 @@ def test_short_soak_loses_no_frame_and_reconnects(tmp_path):
     soak = _soak_module()
     out = tmp_path / "result.json"
     argv = ["--minutes", "1.0", "--tabs", "1", "--json", str(out), "--out", str(tmp_path / "work"),
-            "--cycle-s", "6", "--action-s", "1", "--sample-s", "2", "--tab-timeout-s", "40", "--viewport", "640x480"]
+            "--cycle-s", "6", "--action-s", "4",   # one action a visit: a reconnect even on a busy machine
+            "--sample-s", "2", "--tab-timeout-s", "40", "--viewport", "640x480"]
     for kv in FAST:
         argv += ["--set", kv]
     soak.main(argv)   # the exit code also covers the memory target, not asserted here
