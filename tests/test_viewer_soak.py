@@ -1,17 +1,17 @@
-"""A short run of benchmarks/viewer_soak.py: the viewer on a tiny synthetic run (64x48, the
-fast settings) for 60 s, one headless Chromium tab that connects, scrubs the frame slider,
+"""A short run of benchmarks/viewer_soak.py: the viewer on a tiny synthetic run (64x48,
+20 coarse iterations) for 90 s, one headless Chromium tab that connects, scrubs the frame slider,
 changes θ, closes and opens again. No frame may be lost between the core and
 trajectory.txt / decisions.jsonl, the server may log no exception, the tab must reconnect
 and the server must drop every closed tab. (Memory growth is the long soak's business:
-a minute is all warm-up.)"""
+90 s is all warm-up.) It runs in its own process, as a user runs it."""
 from __future__ import annotations
 
-import importlib.util
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
-from fast_settings import FAST
 
 from app.viewer.headless import missing_reason
 
@@ -21,22 +21,19 @@ pytestmark = pytest.mark.skipif(_MISSING is not None, reason=f"soak test skipped
 SOAK = Path(__file__).resolve().parents[1] / "benchmarks" / "viewer_soak.py"
 
 
-def _soak_module():
-    spec = importlib.util.spec_from_file_location("viewer_soak", SOAK)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_short_soak_loses_no_frame_and_reconnects(tmp_path):
-    soak = _soak_module()
     out = tmp_path / "result.json"
-    argv = ["--minutes", "1.0", "--tabs", "1", "--json", str(out), "--out", str(tmp_path / "work"),
+    argv = [sys.executable, str(SOAK), "--minutes", "1.5", "--tabs", "1", "--json", str(out), "--out", str(tmp_path / "work"),
             "--cycle-s", "6", "--action-s", "4",   # one action a visit: a reconnect even on a busy machine
-            "--sample-s", "2", "--tab-timeout-s", "40", "--viewport", "640x480"]
-    for kv in FAST:
+            "--sample-s", "2", "--tab-timeout-s", "25", "--viewport", "640x480"]
+    # 64x48, but not the fastest settings: frames every few hundred ms would keep the page
+    # busy redrawing, and one visit's actions would outlast the tab phase.
+    for kv in ("data.width=64", "data.height=48", "tracking.coarse_iters=20"):
         argv += ["--set", kv]
-    soak.main(argv)   # the exit code also covers the memory target, not asserted here
+    # Its own process, as a user runs it: nothing the suite's earlier tests left in this one
+    # (servers, browser drivers, threads) can slow the tab's visits or count as its exception.
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=SOAK.parents[1])
+    assert out.is_file(), proc.stderr[-3000:]   # the exit code also covers the memory target, not asserted here
     r = json.loads(out.read_text())
     for key in ("frames_processed", "frames_written", "lost_frames", "rss_mb_start", "rss_mb_end", "rss_growth_mb",
                 "server_exceptions", "fps_with_tabs", "fps_without_tabs"):
@@ -47,6 +44,6 @@ def test_short_soak_loses_no_frame_and_reconnects(tmp_path):
     assert r["frames"]["live_checks_files_behind"] == 0
     assert r["server_exceptions"] == 0, r["server_log"]["exceptions"]
     t = r["tabs_detail"]
-    assert t["reconnects"] >= 1 and t["failed_connects"] == 0, t["connect_log"]
+    assert t["reconnects"] >= 1 and t["failed_connects"] == 0, json.dumps(t, default=str)[:4000]
     assert t["disconnects_not_dropped"] == 0 and t["clients_after_tabs"] == 0
     assert len(r["rss_series"]) >= 5
