@@ -125,7 +125,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seg-model", required=True, metavar="FILE",
                    help="*.tflite (LiteRT: pip install ai-edge-litert) or *.pt/*.onnx (ultralytics), or auto: "
                         "the model the default segmenter finds ($GASSIDY_MODELS, ~/.cache/gassidy/models/, "
-                        "ultralytics' weights)")
+                        "models/ beside the data, ultralytics' weights)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="mask folder to write (default: DIR/masks, or ~/.cache/gassidy/masks/<name>-<hash>/ "
                         "when DIR is read-only; runs look in both)")

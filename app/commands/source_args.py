@@ -28,8 +28,8 @@ def add_source_args(p: argparse.ArgumentParser, *, required: bool = True, defaul
     seg.add_argument("--seg-model", metavar="FILE", default="auto",
                      help="segmentation model: *.tflite (LiteRT), *.pt / *.onnx (ultralytics), ground_truth, "
                           "none (no objects), or auto (default): the synthetic scene's ground truth, else "
-                          "DIR/masks, else a model from $GASSIDY_MODELS, ~/.cache/gassidy/models/ or "
-                          "ultralytics' weights, run once ahead of SLAM into a mask cache")
+                          "DIR/masks, else a model from $GASSIDY_MODELS, ~/.cache/gassidy/models/, a models/ "
+                          "folder beside the data or ultralytics' weights, run once ahead of SLAM into a mask cache")
 
 
 def add_shortcut_args(p: argparse.ArgumentParser) -> None:
