@@ -65,7 +65,10 @@ mapping:
   lr_opacity: 0.05
   lr_scales: 1.0e-3
   lr_rotations: 1.0e-3
-  threaded: false        # mapping in its own thread (results must not depend on timing)
+  threaded: false        # map keyframes on their own thread while tracking goes on; no new keyframe until
+                         # the last one's map is in
+  join_frames: 2         # >= 1; threaded + slam.deterministic: a keyframe's map is taken exactly this many
+                         # frames later (waiting for it if need be)
   reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped
                          # object can be judged static and return (false: none from dynamic pixels)
   carve_margin_m: 0.15   # >= 0; on keyframes remove Gaussians the sensor sees through (in front of every
@@ -75,7 +78,10 @@ mapping:
 
 slam:
   dynamic: true          # false = the static GS-SLAM-style baseline (no masks, lifecycle, pruning)
-  deterministic: true    # seed everything, deterministic kernels
+  deterministic: true    # the same result every run: seeded, fixed thread counts, threaded mapping joined at
+                         # fixed frames; false: threads follow the load, each map is taken when ready
+  threads: 0             # >= 0; tracking (and mapping) OpenMP threads; 0 = auto (all cores, shared with the
+                         # mapping thread; non-deterministic: one fewer while another process keeps a core busy)
 
 data:
   start: 0               # >= 0; first frame index

@@ -405,7 +405,14 @@ class MappingConfig(_Section):
     lr_opacity: float = _field(0.05, "learning rate of the opacity logits", **_POSITIVE)
     lr_scales: float = _field(1e-3, "learning rate of the log-scales", **_POSITIVE)
     lr_rotations: float = _field(1e-3, "learning rate of the quaternions", **_POSITIVE)
-    threaded: bool = _field(False, "run mapping in its own thread (tests keep this off for determinism)")
+    threaded: bool = _field(
+        False, "map keyframes on a thread of their own while the next frames are tracked (MonoGS's back end); "
+        "no new keyframe is taken until the last one's map is in"
+    )
+    join_frames: int = _field(
+        2, "threaded with slam.deterministic: a keyframe's map is taken exactly this many frames after it "
+        "(waiting for it if need be), so that every run gives the same result; 1 = the next frame", range=(1, None)
+    )
     reseed_excluded: bool = _field(
         True, "on keyframes, re-seed excluded objects from their current pixels as probation Gaussians "
         "(hidden from tracking and from other views), so an object that stopped can be judged static "
@@ -429,7 +436,16 @@ class SlamConfig(_Section):
     _section: ClassVar[str] = "slam"
 
     dynamic: bool = _field(True, "dynamic-object handling; false = the static GS-SLAM-style baseline")
-    deterministic: bool = _field(True, "seed everything and use deterministic kernels")
+    deterministic: bool = _field(
+        True, "the same result on every run: seeded, fixed thread counts, and threaded mapping joined at fixed "
+        "frames (mapping.join_frames); false = threads follow the machine's load and the tracker takes each "
+        "map as soon as it is ready"
+    )
+    threads: int = _field(
+        0, "OpenMP threads of the tracking thread (the mapping thread's too, when threaded); 0 = auto: all cores "
+        "the process may use (less the mapping thread's half while it maps), and with slam.deterministic false "
+        "one fewer while other processes keep a core busy", range=(0, None)
+    )
 
 
 @dataclass(frozen=True)

@@ -653,3 +653,22 @@ def test_the_viewer_makes_openmp_wait_passively_unless_told_otherwise(user_env, 
     assert policy_after("import os, app.viewer.cli as c; c._passive_openmp(); import torch", user_env) == str(expected)
     # torch (and its OpenMP) already loaded: setting it now would change nothing, so it is left alone
     assert policy_after("import os, torch, app.viewer.cli as c; c._passive_openmp()", {}) == "None"
+
+
+def test_status_shows_tracking_and_mapping_rates():
+    history = RunHistory()
+    pose = np.eye(4)
+    # The first keyframe (the map's initialisation) does not count; then one every 2 s
+    # of arrival time, 1.5 s of mapping each.
+    events = [(0.0, run_started(40)), (0.0, KeyframeAdded(0, 0, pose, 100, 0, mapping_ms=9000.0))]
+    events += [(1.0 + 2.0 * k, KeyframeAdded(3 * k + 3, k + 1, pose, 10, 0, mapping_ms=1500.0)) for k in range(4)]
+    events += [(0.5 * i, frame_event(i, images=False)) for i in range(3)]
+    history.ingest(events)
+    rate, ms = history.mapping_rate()
+    assert rate == pytest.approx(0.5) and ms == pytest.approx(1500.0)
+    status = status_markdown(history, shown=None, state="running")
+    assert "tracking 2.00 fps" in status and "mapping 0.50 keyframes/s (1.5 s each)" in status
+    # One keyframe after the first is not a rate yet.
+    fresh = RunHistory()
+    fresh.ingest(events[:3])
+    assert fresh.mapping_rate() is None and "mapping" not in status_markdown(fresh, shown=None, state="running")

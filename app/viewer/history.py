@@ -46,6 +46,7 @@ __all__ = [
 IMAGE_FRAMES = 300   # frames whose RGB / rendered / depth thumbnails are kept (JPEG)
 MASK_FRAMES = 5000   # frames whose object-id mask is kept (PNG)
 JPEG_QUALITY = 80
+KEYFRAME_RATE_WINDOW = 6  # keyframes the mapping rate of the status line is taken over
 
 
 # ----------------------------------------------------------------------------- encoding
@@ -224,6 +225,7 @@ class RunHistory:
         self.info = RunInfo()
         self.frames: list[FrameRecord] = []
         self.keyframe_poses: list[np.ndarray] = []   # [4, 4] each, in keyframe order
+        self.keyframe_maps: list[tuple[float, float]] = []  # (arrival s, mapping ms) of the last keyframes
         self._gt_raw: tuple[np.ndarray, np.ndarray] | None = None  # (timestamps, poses) as received
         self.gt_timestamps: np.ndarray | None = None
         self.gt_poses_c2w: np.ndarray | None = None  # aligned to the estimate once frame 0 is in
@@ -254,6 +256,8 @@ class RunHistory:
                     changed.add("frames")
                 elif isinstance(event, KeyframeAdded):
                     self.keyframe_poses.append(np.asarray(event.pose_c2w, np.float64).copy())
+                    self.keyframe_maps = (self.keyframe_maps + [(float(arrival), float(event.mapping_ms))])[
+                        -KEYFRAME_RATE_WINDOW:]
                     changed.add("keyframes")
                 elif isinstance(event, MapChanged):
                     self.n_gaussians = int(event.n_gaussians)
@@ -337,6 +341,16 @@ class RunHistory:
         with self.lock:
             ms = [f.total_ms for f in self.frames[-window:] if math.isfinite(f.total_ms) and f.total_ms > 0]
         return 1000.0 / (sum(ms) / len(ms)) if ms else None
+
+    def mapping_rate(self) -> tuple[float, float] | None:
+        """(keyframes mapped per second, mean ms of mapping per keyframe) over the last
+        ``KEYFRAME_RATE_WINDOW`` keyframes, the first (the map's initialisation) left out;
+        None until two keyframes after the first have arrived."""
+        with self.lock:
+            maps = self.keyframe_maps[1:] if len(self.keyframe_poses) <= KEYFRAME_RATE_WINDOW else self.keyframe_maps
+        if len(maps) < 2 or maps[-1][0] <= maps[0][0]:
+            return None
+        return (len(maps) - 1) / (maps[-1][0] - maps[0][0]), float(np.mean([ms for _, ms in maps]))
 
     def image_memory_bytes(self) -> int:
         with self.lock:

@@ -90,13 +90,17 @@ def decisions_markdown(rec: FrameRecord | None) -> str:
 
 def status_markdown(history: RunHistory, *, shown: FrameRecord | None, state: str, error: str | None = None,
                     overhead_note: str = "") -> str:
-    """The status line: frame i / N, fps, #Gaussians, #keyframes, ATE so far, run state."""
+    """The status line: frame i / N, tracking fps, mapping keyframes/s, #Gaussians,
+    #keyframes, ATE so far, run state."""
     n, total = history.n_processed, history.info.n_frames
     last = history.frame_at(n - 1) if n else None
     parts = [f"**{state}**", f"frame {n} / {total}" if total else f"frame {n}"]
     fps = history.fps()
     if fps is not None:
-        parts.append(f"{fps:.2f} fps")
+        parts.append(f"tracking {fps:.2f} fps")
+    mapping = history.mapping_rate()
+    if mapping is not None:
+        parts.append(f"mapping {mapping[0]:.2f} keyframes/s ({mapping[1] / 1000:.1f} s each)")
     if last is not None:
         parts.append(f"{last.n_gaussians:,} Gaussians")
         parts.append(f"{last.n_keyframes} keyframes")

@@ -98,6 +98,7 @@ class FrameProcessed:
     n_keyframes: int = 0
     images: FrameImages | None = None
     params_changed: list[str] = field(default_factory=list)  # "section.key=value" applied from this frame
+    threads: int = 0                 # OpenMP threads the tracker used (slam.threads)
 
 
 @dataclass
@@ -109,6 +110,7 @@ class KeyframeAdded:
     pose_c2w: np.ndarray       # [4, 4] float64
     n_new_gaussians: int
     n_pruned: int              # Gaussians of dynamic objects removed on this keyframe
+    mapping_ms: float = 0.0    # the mapping job's own time (on the mapping thread when threaded)
 
 
 @dataclass

@@ -76,6 +76,7 @@ MAP_FILE = "map.ply"
 DECISION_KEYS = (
     "frame", "timestamp", "keyframe", "lambda", "theta", "objects", "timing_ms", "flags", "iterations",
     "params_changed",  # "section.key=value" changed during the run (viewer controls), applied from this frame
+    "threads",         # OpenMP threads the tracker used for the frame (slam.threads)
 )  # fmt: skip
 #: The keys of every object in a line's ``objects`` list, in file order.
 OBJECT_KEYS = (
@@ -115,6 +116,7 @@ def decision_record(event: FrameProcessed) -> dict[str, Any]:
         "flags": [str(f) for f in event.flags],
         "iterations": {"coarse": int(coarse), "fine": int(fine)},
         "params_changed": [str(c) for c in event.params_changed],
+        "threads": int(event.threads),
     }
     return json_ready(record)
 

@@ -294,6 +294,11 @@ def _finish(writer: RunWriter, bus: EventBus, system, metrics: RunMetrics, wall_
     """map.ply, metrics.json and RunFinished; each step guarded so the others still happen."""
     if system is not None:
         try:
+            system.finish()  # the keyframe being mapped on the mapping thread, if any
+        except Exception as exc:  # noqa: BLE001 - the map tracked so far is still written
+            log.error("the last keyframe's mapping failed: %s", exc)
+            error = error or f"mapping failed: {exc}"
+        try:
             writer.write_map(system.gaussians)
         except Exception as exc:  # noqa: BLE001 - the line files and metrics still matter
             log.error("map.ply could not be written: %s", exc)

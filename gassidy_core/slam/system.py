@@ -41,7 +41,9 @@ from gassidy_core.slam.events import (
 from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda
 from gassidy_core.slam.odometry import Reference, align_frame
-from gassidy_core.slam.mapping import Keyframe, Mapper
+from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
+from gassidy_core.slam.map_worker import MappingResult, MapWorker
+from gassidy_core.slam.threads import ThreadBudget, set_thread_team, usable_cores
 from gassidy_core.slam.tracking import PhaseResult, Tracker, make_tracking_frame, resize_ids
 
 log = logging.getLogger("gassidy.slam")
@@ -147,14 +149,19 @@ class SlamSystem:
         self.lifecycle = LifecycleTable(cfg.dynamics.static_frames_to_return)
         self.selector = KeyframeSelector.from_config(cfg.keyframes)
         self.mapper = Mapper(cfg.mapping, cfg.loss, intrinsics, self.render_settings, seed=cfg.dynamics.seed)
+        # Threaded, the worker maps on its own copy and self.gaussians is the tracker's.
+        self.threads = ThreadBudget(cfg.slam.threads)
+        self.map_worker = MapWorker(self.mapper, self.gaussians, cfg.mapping.threaded,
+                                    team_threads=self._mapper_team())
+        self.n_frames = 0                       # frames processed so far
+        self._map_job_frame: int | None = None  # n_frames when the job being mapped was submitted
+        self.mapping_wall_ms = 0.0              # the mapping thread's time on finished jobs
         self.exposure = (0.0, 0.0)  # the last tracked frame's (log gain, bias), tracking.exposure
         self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
         self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
         self._excluded_at_keyframe: dict[int, int] = {}  # per object: keyframe count when it was last excluded
-        for key, on in (("mapping.threaded", cfg.mapping.threaded),
-                        ("tracking.pyramid_levels > 1", cfg.tracking.pyramid_levels > 1)):
-            if on:
-                log.warning("%s is not implemented yet; running without it", key)
+        if cfg.tracking.pyramid_levels > 1:
+            log.warning("tracking.pyramid_levels > 1 is not implemented yet; running without it")
 
     def apply_config(self, cfg: GassidyConfig) -> None:
         """Use ``cfg`` from the next frame on (theta, lambda range, iteration counts...)."""
@@ -165,6 +172,67 @@ class SlamSystem:
             self.mapper.cfg, self.mapper.loss_cfg = cfg.mapping, cfg.loss
         if hasattr(self, "lifecycle"):
             self.lifecycle.static_frames_to_return = cfg.dynamics.static_frames_to_return
+
+    # ------------------------------------------------------------------ threads and mapping
+
+    def _mapper_team(self) -> int:
+        """OpenMP threads of the mapping thread: half the cores (at least one), or
+        ``slam.threads`` when fixed."""
+        return self.cfg.slam.threads or max(1, usable_cores() // 2)
+
+    def _tracker_team(self) -> int:
+        """OpenMP threads of the tracking thread for the next frame (:mod:`.threads`).
+        Deterministic: fixed (all cores, less the mapping thread's when threaded), since the
+        float sums depend on the team size. Otherwise the cores the machine leaves free."""
+        cfg = self.cfg
+        if cfg.slam.threads > 0:
+            return cfg.slam.threads
+        cores = self.threads.cores
+        reserved = self._mapper_team() if cfg.mapping.threaded else 0
+        if cfg.slam.deterministic:
+            return max(1, cores - reserved)
+        return max(1, self.threads.tracker_threads() - (reserved if self.map_worker.busy else 0))
+
+    def _take_map(self, timing: dict[str, float]) -> None:
+        """Between frames, threaded: install the map of the keyframe being mapped once it is
+        done; in the deterministic mode exactly ``mapping.join_frames`` frames after it was
+        handed over (waiting for it if need be), so every run tracks on the same maps."""
+        if self._map_job_frame is None:
+            return
+        due = self.cfg.slam.deterministic and self.n_frames >= self._map_job_frame + self.cfg.mapping.join_frames
+        if self.cfg.slam.deterministic and not due:
+            return
+        t0 = time.perf_counter()
+        result = self.map_worker.take(wait=due)
+        if due:
+            timing["map_wait"] = (time.perf_counter() - t0) * 1e3
+        if result is not None:
+            self._install_map(result)
+
+    def _install_map(self, result: MappingResult) -> None:
+        kf = result.keyframe
+        self.gaussians = result.gmap
+        self._map_job_frame = None
+        self.mapping_wall_ms += result.stats.time_ms
+        self._publish_keyframe(kf, result.stats)
+
+    def _publish_keyframe(self, kf: Keyframe, stats: MappingStats) -> None:
+        pose_c2w = se3_inverse(kf.T_w2c.to(torch.float64)).numpy()
+        self.bus.publish(KeyframeAdded(kf.frame, kf.index, pose_c2w, stats.n_new, stats.n_pruned_dynamic,
+                                       mapping_ms=stats.time_ms))
+        if self.map_snapshots:
+            self.bus.publish(self.map_snapshot(kf.frame, kf.excluded_ids))
+
+    def finish(self) -> None:
+        """Wait for the keyframe being mapped, install its map and stop the mapping thread
+        (the end of a run: the written map has every keyframe)."""
+        try:
+            if self._map_job_frame is not None:
+                result = self.map_worker.take(wait=True)
+                if result is not None:
+                    self._install_map(result)
+        finally:
+            self.map_worker.close()
 
     # ------------------------------------------------------------------ helpers
 
@@ -304,6 +372,9 @@ class SlamSystem:
         t_start = time.perf_counter()
         timing = dict(timing_ms or {})
         flags = list(flags)
+        self._take_map(timing)
+        threads = self._tracker_team()
+        set_thread_team(threads)
         dynamic = cfg.slam.dynamic
         instances = [i for i in (instances or []) if i.mask.any()] if dynamic else []
         for inst in instances:
@@ -349,7 +420,7 @@ class SlamSystem:
                 self.selector.reset()  # the seeding frame is the first keyframe
             kf = Keyframe(0, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam)
             t0 = time.perf_counter()
-            stats = self.mapper.initialize(self.gaussians, kf)
+            self.gaussians, stats = self.map_worker.initialize(kf)
             timing["mapping"] = (time.perf_counter() - t0) * 1e3
             last_render = self.render_view(se3_inverse(T).numpy())
         elif not no_map:
@@ -447,28 +518,35 @@ class SlamSystem:
         uncovered = 0.0
         if last_render is not None and not first and tf is not None:
             uncovered = uncovered_share(last_render.alpha.detach(), tf.depth_m, id_image, excluded)
-        kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth,
-                                    uncovered=uncovered) if (first or not no_map) \
-            else KeyframeDecision(False, "none", float("nan"), float("nan"), 0.0)
+        mapping_busy = self._map_job_frame is not None  # threaded: no new keyframe until its map is in
+        if mapping_busy:
+            kdec = KeyframeDecision(False, "mapping_busy", float("nan"), float("nan"), 0.0)
+        elif first or not no_map:
+            kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth, uncovered=uncovered)
+        else:
+            kdec = KeyframeDecision(False, "none", float("nan"), float("nan"), 0.0)
         if kdec.is_keyframe and not first:
             t0 = time.perf_counter()
             self.n_keyframes += 1
             kf = Keyframe(self.n_keyframes - 1, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam,
                           set(excluded), self.exposure)
-            stats = self.mapper.add_keyframe(self.gaussians, kf, excluded)
-            timing["mapping"] = (time.perf_counter() - t0) * 1e3
-        if kdec.is_keyframe:
-            if first:
-                self.n_keyframes = 1
-            self.bus.publish(KeyframeAdded(frame.index, self.n_keyframes - 1, pose_c2w, stats.n_new,
-                                           stats.n_pruned_dynamic))
-            if self.map_snapshots:
-                self.bus.publish(self.map_snapshot(frame.index, excluded))
+            result = self.map_worker.submit(kf, set(excluded), cfg.mapping, cfg.loss)
+            if result is None:   # threaded: mapped while the next frames are tracked
+                self._map_job_frame = self.n_frames
+                timing["mapping_handoff"] = (time.perf_counter() - t0) * 1e3
+            else:
+                timing["mapping"] = (time.perf_counter() - t0) * 1e3
+                self._publish_keyframe(kf, result.stats)
+        if kdec.is_keyframe and first:
+            self.n_keyframes = 1
+            self._publish_keyframe(kf, stats)
 
         if moved_on and not kdec.is_keyframe and cfg.mapping.prune_moved_on:
             # An excluded object judged dynamic again has moved on from its probation copy: it
             # would stand in the map as a ghost until the next keyframe, which re-seeds it.
-            self.gaussians.prune(self.gaussians.select_objects(moved_on))
+            if self.map_worker.threaded:
+                self.gaussians.prune(self.gaussians.select_objects(moved_on))
+            self.map_worker.edit_prune_objects(moved_on)
 
         objects = []
         for oid in present:
@@ -492,10 +570,12 @@ class SlamSystem:
             background_loss_flow=[float(v) for v in flows.flow(0)] if flows is not None else [],
             iterations=iters, timing_ms=timing, flags=flags, ate_cm_so_far=self._ate_cm,
             n_gaussians=len(self.gaussians), n_keyframes=self.n_keyframes, params_changed=list(params_changed),
+            threads=threads,
         )
         if self.thumbnail_width > 0:
             t0 = time.perf_counter()
             event.images = frame_thumbnails(frame.rgb, last_render, id_image, self.thumbnail_width)
             timing["thumbnails"] = (time.perf_counter() - t0) * 1e3
+        self.n_frames += 1
         self.bus.publish(event)
         return event

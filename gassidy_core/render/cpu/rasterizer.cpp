@@ -30,6 +30,7 @@
 #ifdef _OPENMP
 #include <omp.h>
 #endif
+#include <type_traits>
 
 namespace {
 
@@ -488,6 +489,10 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
   std::vector<float> isect_grad((size_t)n_isect * G_STRIDE, 0.0f);
   float* IGR = isect_grad.data();
 
+  // MAP: the map's colour and opacity gradients are wanted too; without them (tracking:
+  // the pose only) their accumulators and horizontal sums are skipped.
+  auto raster_backward = [&](auto map_tag) {
+  constexpr bool MAP = decltype(map_tag)::value;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(num_threads())
   for (int tile = 0; tile < n_tiles; ++tile) {
     const int start = TO[tile], end = TO[tile + 1];
@@ -529,14 +534,16 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
         const vf a = row_alpha(op, ca, cbb, cc, dx, dy, g);
         const vi active = (lst[r] > local) & (a >= ALPHA_MIN);
         const vf one_m = 1.0f - a;
-        const vf Ti = active ? T[r] / one_m : T[r];
+        const vf inv_one_m = 1.0f / one_m;  // one division per row, not two
+        const vf Ti = active ? T[r] * inv_one_m : T[r];
         const vf w = active ? a * Ti : vf{};
-        a_r += w * gcr[r]; a_g += w * gcg[r]; a_b += w * gcb[r]; a_z += w * gd[r];
+        if (MAP) { a_r += w * gcr[r]; a_g += w * gcg[r]; a_b += w * gcb[r]; }
+        a_z += w * gd[r];
         vf dL_da = Ti * ((gr - Sr[r]) * gcr[r] + (gg - Sg[r]) * gcg[r] + (gb - Sb[r]) * gcb[r] + (gz - Sd[r]) * gd[r]) +
-                   gextra[r] / one_m;
+                   gextra[r] * inv_one_m;
         // alpha = min(0.99, op * G): no gradient through the clamp.
         dL_da = (active & (op * g < ALPHA_MAX)) ? dL_da : vf{};
-        a_op += dL_da * g;
+        if (MAP) a_op += dL_da * g;
         const vf dL_dpow = dL_da * op * g;
         a_mx += dL_dpow * (ca * dx + cbb * dy);
         a_my += dL_dpow * (cbb * dx + cc * dy);
@@ -551,9 +558,12 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
       }
       float* G = IGR + (int64_t)e * G_STRIDE;
       G[G_MX] = hsum(a_mx); G[G_MY] = hsum(a_my); G[G_CA] = hsum(a_ca); G[G_CB] = hsum(a_cb); G[G_CC] = hsum(a_cc);
-      G[G_OP] = hsum(a_op); G[G_R] = hsum(a_r); G[G_G] = hsum(a_g); G[G_B] = hsum(a_b); G[G_Z] = hsum(a_z);
+      G[G_Z] = hsum(a_z);
+      if (MAP) { G[G_OP] = hsum(a_op); G[G_R] = hsum(a_r); G[G_G] = hsum(a_g); G[G_B] = hsum(a_b); }
     }
   }
+  };
+  if (need_map_grads) raster_backward(std::true_type{}); else raster_backward(std::false_type{});
 
   timer.lap("raster backward");
   // Reduce intersection slots per Gaussian.

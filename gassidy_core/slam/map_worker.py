@@ -1,0 +1,185 @@
+"""Mapping off the tracking path (``mapping.threaded``): MonoGS's front-end / back-end split.
+
+The worker owns the map that mapping optimises (the *master*). With ``threaded`` it runs
+each keyframe's :meth:`~gassidy_core.slam.mapping.Mapper.add_keyframe` on its own thread
+and publishes a copy of the master when done; the tracker keeps tracking on the copy it
+has and takes the new one between frames (:class:`~gassidy_core.slam.system.SlamSystem`
+decides when: as soon as it is ready, or at a fixed frame in the deterministic mode).
+Without ``threaded`` every call runs inline on the caller's map, exactly the sequential
+pipeline.
+
+One job at a time: the tracker asks for no keyframe while one is being mapped (as MonoGS's
+front end waits for its back end), so the keyframe rate follows what mapping can do.
+
+Edits between keyframes (``mapping.prune_moved_on``: an excluded object's probation
+Gaussians removed as soon as it moves on) reach the master before the next job, and the
+tracker re-applies those issued after a job was submitted to that job's copy when it takes
+it, so the order of events is the sequential pipeline's.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+from gassidy_core.config import LossConfig, MappingConfig
+from gassidy_core.gaussians import GaussianMap
+from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
+from gassidy_core.slam.threads import set_thread_team
+
+log = logging.getLogger("gassidy.slam")
+
+
+@dataclass
+class MappingResult:
+    """A finished keyframe job."""
+
+    job: int                 # 0-based count of jobs (keyframes after the first)
+    keyframe: Keyframe
+    stats: MappingStats
+    gmap: GaussianMap        # the master after the job (a copy when threaded)
+    finished_at: float = 0.0  # time.perf_counter() when the job ended
+
+
+@dataclass
+class _Job:
+    job: int
+    keyframe: Keyframe
+    excluded: set[int]
+    edits: list[frozenset[int]]
+    mapping_cfg: MappingConfig
+    loss_cfg: LossConfig
+
+
+def apply_prune_edits(gmap: GaussianMap, edits: list[frozenset[int]]) -> int:
+    """Remove the Gaussians of each edit's object ids, in order; returns how many went."""
+    removed = 0
+    for ids in edits:
+        mask = gmap.select_objects(ids)
+        if bool(mask.any()):
+            removed += gmap.prune(mask)
+    return removed
+
+
+class MapWorker:
+    """Runs the mapper's jobs, inline or on its own thread.
+
+    ``team_threads``: the OpenMP team of the mapping thread (threaded only).
+    """
+
+    def __init__(self, mapper: Mapper, gmap: GaussianMap, threaded: bool, team_threads: int = 1):
+        self.mapper = mapper
+        self.master = gmap
+        self.threaded = bool(threaded)
+        self.team_threads = int(team_threads)
+        self.n_submitted = 0
+        self._edits: list[tuple[int, frozenset[int]]] = []  # (jobs submitted when issued, ids)
+        self._cond = threading.Condition()
+        self._pending: _Job | None = None      # submitted, not yet finished
+        self._done: MappingResult | None = None  # finished, not yet taken
+        self._error: BaseException | None = None
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if self.threaded:
+            self._thread = threading.Thread(target=self._work, name="gassidy-mapping", daemon=True)
+            self._thread.start()
+
+    # ---------------------------------------------------------------- tracker side
+
+    @property
+    def busy(self) -> bool:
+        """A job is submitted and its result not yet taken."""
+        with self._cond:
+            return self._pending is not None or self._done is not None
+
+    def initialize(self, kf: Keyframe) -> tuple[GaussianMap, MappingStats]:
+        """The first keyframe, inline (there is nothing to track against before it)."""
+        stats = self.mapper.initialize(self.master, kf)
+        return (self.master.clone() if self.threaded else self.master), stats
+
+    def edit_prune_objects(self, ids: set[int]) -> None:
+        """Remove these objects' Gaussians from the master before the next job."""
+        if self.threaded:
+            with self._cond:
+                self._edits.append((self.n_submitted, frozenset(ids)))
+        else:
+            apply_prune_edits(self.master, [frozenset(ids)])
+
+    def submit(self, kf: Keyframe, excluded: set[int], mapping_cfg: MappingConfig,
+               loss_cfg: LossConfig) -> MappingResult | None:
+        """Map a keyframe. Inline: runs it and returns the result. Threaded: queues it and
+        returns None (one job at a time: raises if one is still untaken)."""
+        self.raise_error()
+        job = self.n_submitted
+        self.n_submitted += 1
+        if not self.threaded:
+            self.mapper.cfg, self.mapper.loss_cfg = mapping_cfg, loss_cfg
+            stats = self.mapper.add_keyframe(self.master, kf, excluded)
+            return MappingResult(job, kf, stats, self.master, time.perf_counter())
+        with self._cond:
+            if self._pending is not None or self._done is not None:
+                raise RuntimeError("a mapping job is still running; take its result first")
+            edits = [ids for issued, ids in self._edits if issued == job]
+            self._pending = _Job(job, kf, set(excluded), edits, mapping_cfg, loss_cfg)
+            self._cond.notify_all()
+        return None
+
+    def take(self, wait: bool) -> MappingResult | None:
+        """The finished job's result (its copy of the map with the edits issued since it was
+        submitted applied), or None when none is finished and ``wait`` is False (or none is
+        pending at all)."""
+        self.raise_error()
+        if not self.threaded:
+            return None
+        with self._cond:
+            while wait and self._done is None and self._pending is not None and self._error is None:
+                self._cond.wait()
+            result, self._done = self._done, None
+            if result is not None:
+                later = [ids for issued, ids in self._edits if issued > result.job]
+                self._edits = [(issued, ids) for issued, ids in self._edits if issued > result.job]
+        self.raise_error()
+        if result is not None:
+            apply_prune_edits(result.gmap, later)
+        return result
+
+    def raise_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise RuntimeError(f"mapping thread failed: {type(error).__name__}: {error}") from error
+
+    def close(self) -> None:
+        """Stop the thread (after the job it is running)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    # ---------------------------------------------------------------- mapping thread
+
+    def _work(self) -> None:
+        set_thread_team(self.team_threads)
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                if self._pending is None:
+                    return
+                job = self._pending
+            try:
+                apply_prune_edits(self.master, job.edits)
+                self.mapper.cfg, self.mapper.loss_cfg = job.mapping_cfg, job.loss_cfg
+                stats = self.mapper.add_keyframe(self.master, job.keyframe, job.excluded)
+                result = MappingResult(job.job, job.keyframe, stats, self.master.clone(), time.perf_counter())
+            except BaseException as exc:  # noqa: BLE001 - handed to the tracker thread
+                log.exception("mapping of keyframe %d failed", job.keyframe.index)
+                with self._cond:
+                    self._error, self._pending = exc, None
+                    self._cond.notify_all()
+                return
+            with self._cond:
+                self._done, self._pending = result, None
+                self._cond.notify_all()
