@@ -42,6 +42,7 @@ def run_mode(frames, instances_classes: dict, labels: dict, overrides: list[str]
         for k, v in ev.timing_ms.items():
             stages.setdefault(k, []).append(v)
         excluded[f.stem] = {o.id for o in ev.objects if o.excluded}
+    system.finish()   # the mapping thread's last keyframe
     wall = time.perf_counter() - t0
     est = Trajectory(np.array(system.timestamps), np.stack(system.poses_c2w), "estimate")
     ate = compute_ate(gt, est)

@@ -20,6 +20,7 @@ tracking:
   lr_rotation: 0.005     # > 0; Adam, per iteration (measured: recovers 3 cm / 2 deg, tests/test_tracking.py)
   lr_translation: 0.005  # > 0
   fine_lr_decay: 0.97    # (0, 1]; fine-phase learning rates shrink by this factor per iteration
+  fine_lr_scale: 0.5     # > 0; fine-phase learning rates are the two above times this
   constant_velocity: true  # start from a constant-velocity prediction instead of the previous pose
                          # (a predicted step above 10 cm / 10 deg is a failure, not a velocity)
   exposure: true         # optimise a per-frame affine exposure correction (auto exposure), as MonoGS
@@ -65,10 +66,12 @@ mapping:
   lr_opacity: 0.05
   lr_scales: 1.0e-3
   lr_rotations: 1.0e-3
-  threaded: false        # map keyframes on their own thread while tracking goes on; no new keyframe until
+  threaded: true         # map keyframes on their own thread while tracking goes on; no new keyframe until
                          # the last one's map is in
   join_frames: 2         # >= 1; threaded + slam.deterministic: a keyframe's map is taken exactly this many
                          # frames later (waiting for it if need be)
+  seed_explained: false  # keyframes seed 1 in downsample_keyframe of all usable pixels, also where the map
+                         # explains them already (SPEC 5); false: only where it does not (bounded map)
   reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped
                          # object can be judged static and return (false: none from dynamic pixels)
   carve_margin_m: 0.15   # >= 0; on keyframes remove Gaussians the sensor sees through (in front of every
@@ -78,10 +81,10 @@ mapping:
 
 slam:
   dynamic: true          # false = the static GS-SLAM-style baseline (no masks, lifecycle, pruning)
-  deterministic: true    # the same result every run: seeded, fixed thread counts, threaded mapping joined at
-                         # fixed frames; false: threads follow the load, each map is taken when ready
-  threads: 0             # >= 0; tracking (and mapping) OpenMP threads; 0 = auto (all cores, shared with the
-                         # mapping thread; non-deterministic: one fewer while another process keeps a core busy)
+  deterministic: true    # the same result every run: seeded, mapping on a fixed thread count, threaded
+                         # mapping joined at fixed frames; false: each keyframe's map is taken when ready
+  threads: 0             # >= 0; OpenMP threads of tracking and mapping; 0 = auto: mapping fixed (all cores
+                         # inline, half threaded), tracking on the cores other processes leave free
 
 data:
   start: 0               # >= 0; first frame index

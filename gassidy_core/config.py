@@ -307,6 +307,10 @@ class TrackingConfig(_Section):
         0.97, "fine phase: learning rates shrink by this factor every iteration (1 = constant)",
         range=(0, 1), closed=_LEFT_OPEN,
     )
+    fine_lr_scale: float = _field(
+        0.5, "fine phase: the pose learning rates times this (it starts from the coarse pose, already close)",
+        **_POSITIVE,
+    )
     constant_velocity: bool = _field(
         True, "start from a constant-velocity prediction instead of the previous pose (a predicted step above "
         "10 cm or 10 deg is taken as a tracking failure and not extrapolated)"
@@ -406,12 +410,17 @@ class MappingConfig(_Section):
     lr_scales: float = _field(1e-3, "learning rate of the log-scales", **_POSITIVE)
     lr_rotations: float = _field(1e-3, "learning rate of the quaternions", **_POSITIVE)
     threaded: bool = _field(
-        False, "map keyframes on a thread of their own while the next frames are tracked (MonoGS's back end); "
+        True, "map keyframes on a thread of their own while the next frames are tracked (MonoGS's back end); "
         "no new keyframe is taken until the last one's map is in"
     )
     join_frames: int = _field(
         2, "threaded with slam.deterministic: a keyframe's map is taken exactly this many frames after it "
         "(waiting for it if need be), so that every run gives the same result; 1 = the next frame", range=(1, None)
+    )
+    seed_explained: bool = _field(
+        False, "on keyframes, seed 1 in downsample_keyframe of all usable pixels (SPEC section 5), also where the "
+        "map already explains the view; false = only where it does not (at downsample_first), so the map "
+        "grows with new surface only",
     )
     reseed_excluded: bool = _field(
         True, "on keyframes, re-seed excluded objects from their current pixels as probation Gaussians "
@@ -437,14 +446,14 @@ class SlamConfig(_Section):
 
     dynamic: bool = _field(True, "dynamic-object handling; false = the static GS-SLAM-style baseline")
     deterministic: bool = _field(
-        True, "the same result on every run: seeded, fixed thread counts, and threaded mapping joined at fixed "
-        "frames (mapping.join_frames); false = threads follow the machine's load and the tracker takes each "
-        "map as soon as it is ready"
+        True, "the same result on every run: seeded, mapping on a fixed thread count, and threaded mapping "
+        "joined at fixed frames (mapping.join_frames); false = the tracker takes each keyframe's map as soon "
+        "as it is ready (faster, timing-dependent)"
     )
     threads: int = _field(
-        0, "OpenMP threads of the tracking thread (the mapping thread's too, when threaded); 0 = auto: all cores "
-        "the process may use (less the mapping thread's half while it maps), and with slam.deterministic false "
-        "one fewer while other processes keep a core busy", range=(0, None)
+        0, "OpenMP threads of tracking and mapping; 0 = auto: mapping on a fixed count (all cores inline, half "
+        "on the mapping thread), tracking on the cores left free, one fewer per core other processes keep "
+        "busy (tracking's result does not depend on it)", range=(0, None)
     )
 
 

@@ -26,7 +26,7 @@ from gassidy_core.slam.system import SlamSystem
 from gassidy_core.slam.threads import CpuShare, ThreadBudget
 
 # Keyframes often (every 3rd frame at most), so the short run maps several.
-SETTINGS = FAST + ["keyframes.max_gap=3", "slam.threads=1"]
+SETTINGS = FAST + ["keyframes.max_gap=3", "slam.threads=1"]  # one thread: the sequential run is comparable bit for bit
 
 
 @pytest.fixture(scope="module")
@@ -113,19 +113,23 @@ def _map_of(ids: list[int]) -> GaussianMap:
                                  keyframe_id=0)
 
 
-def test_edits_reach_the_master_before_the_next_job_and_the_copy_taken():
+def test_edits_prune_what_the_tracker_saw_in_the_master_and_in_the_copy_taken():
     mapper = _RecordingMapper()
-    worker = MapWorker(mapper, _map_of([0, 5, 5]), threaded=True)
+    tracker_copy = _map_of([0, 5, 5])
+    worker = MapWorker(mapper, tracker_copy.clone(), threaded=True)
     try:
         worker.submit(_kf(0, 1), set(), None, None)
-        worker.edit_prune_objects({7})          # issued after job 0: applies to its result
+        # Issued while job 0 runs, naming the tracker's Gaussians of object 5 by uid: gone
+        # from job 0's copy when it is taken; the Gaussian of 7 job 0 added is untouched
+        # (an edit by object id would have removed a fresh probation copy nobody judged).
+        worker.edit_prune(tracker_copy.uids[tracker_copy.select_objects({5})])
+        worker.edit_prune(tracker_copy.uids[tracker_copy.select_objects({7})])   # none in the copy
         result = worker.take(wait=True)
-        assert sorted(result.gmap.object_ids.tolist()) == [0, 5, 5]   # job 0's Gaussian of 7 is gone
-        worker.edit_prune_objects({5})
+        assert sorted(result.gmap.object_ids.tolist()) == [0, 7]
         worker.submit(_kf(1, 4), set(), None, None)
         result = worker.take(wait=True)
-        assert mapper.seen == [[0, 5, 5], [0]]   # job 1 started without 7 (edit 1) and 5 (edit 2)
-        assert sorted(result.gmap.object_ids.tolist()) == [0, 7]
+        assert mapper.seen == [[0, 5, 5], [0, 7]]   # job 1 started from the master without object 5
+        assert sorted(result.gmap.object_ids.tolist()) == [0, 7, 7]
     finally:
         worker.close()
 
@@ -148,13 +152,13 @@ class _FixedShare:
         return self.others
 
 
-@pytest.mark.parametrize("others, busy, expected", [
-    (0.0, False, 4), (0.3, False, 4), (0.9, False, 3), (1.8, False, 2), (0.0, True, 3), (3.9, True, 1),
+@pytest.mark.parametrize("others, reserved, expected", [
+    (0.0, 0, 4), (0.3, 0, 4), (0.9, 0, 3), (1.8, 0, 2), (0.0, 2, 2), (3.9, 2, 1),
 ])
-def test_thread_budget_leaves_the_cores_others_use(others, busy, expected):
+def test_thread_budget_leaves_the_cores_others_use(others, reserved, expected):
     budget = ThreadBudget(cores=4, share=_FixedShare(others))
-    assert budget.tracker_threads(mapping_busy=busy) == expected
-    assert ThreadBudget(fixed=3, cores=4, share=_FixedShare(others)).tracker_threads(busy) == 3
+    assert budget.tracker_threads(reserved) == expected
+    assert ThreadBudget(fixed=3, cores=4, share=_FixedShare(others)).tracker_threads(reserved) == 3
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CpuShare reads /proc (Linux only)")
@@ -169,3 +173,51 @@ def test_cpu_share_sees_another_busy_process():
         busy.kill()
         busy.wait()
     assert share.available and seen >= 0.5
+
+
+def test_tracking_gives_the_same_result_on_any_thread_count(walking):
+    """The tracker's team follows the machine's load, so its result must not depend on it;
+    per-thread partial sums of the pose gradient made 1 and 2 threads differ by 9 mm after
+    8 frames of BONN crowd."""
+    runs = []
+    for n in (1, 2):
+        cfg = load_config("synthetic", FAST + ["keyframes.max_gap=3", "mapping.threaded=false"])
+        system = SlamSystem(cfg, walking[0].intrinsics)
+        system.threads = ThreadBudget(fixed=n)       # the tracker's team only; mapping's stays fixed
+        for f in walking[:8]:
+            assert system.process(f, f.extras["instances"]).threads == n
+        system.finish()
+        runs.append(_state(system))
+    assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
+
+
+def test_image_scores_wait_for_their_keyframes_map(tmp_path, monkeypatch):
+    """With threaded mapping a due frame is scored once the map holds every keyframe up to
+    it (not on the tracker's older copy), and the last due frames are scored at the end."""
+    import json
+
+    from gassidy_core.data.synthetic.dataset import SyntheticDataset
+    from gassidy_core.segmentation.ground_truth import GroundTruthSegmenter
+    from gassidy_core.slam import pipeline
+
+    scored: list[tuple[int, int, int]] = []   # (frame, keyframes decided by then, keyframes in the map)
+    real = pipeline.RunMetrics.add_images
+
+    def spy(self, frame, event, instances, labels, render_view):
+        scored.append((event.frame, event.n_keyframes, system_ref[0].n_keyframes_mapped))
+        return real(self, frame, event, instances, labels, render_view)
+
+    system_ref: list = []
+
+    def factory(cfg, intrinsics, bus, gt):
+        system_ref.append(SlamSystem(cfg, intrinsics, bus, gt_trajectory=gt))
+        return system_ref[0]
+
+    monkeypatch.setattr(pipeline.RunMetrics, "add_images", spy)
+    ds = SyntheticDataset("walking", n_frames=11, width=W, height=H)
+    cfg = load_config("synthetic", SETTINGS + ["mapping.threaded=true", "keyframes.max_gap=1"])
+    pipeline.run_sequence(ds, GroundTruthSegmenter(), cfg, tmp_path, progress=False, system_factory=factory)
+    assert [f for f, _, _ in scored] == [0, 5, 10]
+    assert all(mapped >= decided for _, decided, mapped in scored)
+    images = json.loads((tmp_path / "metrics.json").read_text())["metrics"]["images"]
+    assert images["frames"] == 3

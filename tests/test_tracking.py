@@ -82,6 +82,7 @@ def test_system_processes_frames_and_publishes_typed_events():
     for f in seq.frames:
         ev = system.process(f, f.extras["instances"])
         assert isinstance(ev, FrameProcessed) and np.isfinite(ev.pose_c2w).all()
+    system.finish()   # the keyframe the mapping thread is still on, if any, publishes its event
     frames = [e for e in seen if isinstance(e, FrameProcessed)]
     keyframes = [e for e in seen if isinstance(e, KeyframeAdded)]
     assert [e.frame for e in frames] == [0, 1, 2, 3]

@@ -23,6 +23,9 @@ SYNTHETIC_DEFAULT = "synthetic/walking"
 #: The built-in scene at a processing size that is live on a 2-core CPU (about 0.5 frames/s,
 #: the README's main job); every --set given wins over these.
 SYNTHETIC_SETS = ("data.width=160", "data.height=120", "tracking.resolution_scale=1.0", "keyframes.max_gap=5")
+#: Every live run: the tracker takes each keyframe's map as soon as the mapping thread has
+#: it, so no frame waits for mapping (headless runs join it at fixed frames, reproducibly).
+LIVE_SETS = ("slam.deterministic=false",)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,11 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def viewer_config(args: argparse.Namespace):
-    """(config, source, is_path): the built-in scene with :data:`SYNTHETIC_SETS` when no
-    input is named; --set and the shortcut flags win. Raises ConfigError on bad keys."""
+    """(config, source, is_path): :data:`LIVE_SETS`, and the built-in scene with
+    :data:`SYNTHETIC_SETS` when no input is named; --set and the shortcut flags win. Raises
+    ConfigError on bad keys."""
     builtin = args.dataset is None and args.path is None
     source = args.path or args.dataset or SYNTHETIC_DEFAULT
-    cfg = config_from_args(resolved_config_args(args, source, SYNTHETIC_SETS if builtin else ()))
+    cfg = config_from_args(resolved_config_args(args, source, LIVE_SETS + (SYNTHETIC_SETS if builtin else ())))
     return cfg, source, args.path is not None
 
 

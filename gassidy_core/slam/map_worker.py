@@ -12,9 +12,12 @@ One job at a time: the tracker asks for no keyframe while one is being mapped (a
 front end waits for its back end), so the keyframe rate follows what mapping can do.
 
 Edits between keyframes (``mapping.prune_moved_on``: an excluded object's probation
-Gaussians removed as soon as it moves on) reach the master before the next job, and the
-tracker re-applies those issued after a job was submitted to that job's copy when it takes
-it, so the order of events is the sequential pipeline's.
+Gaussians removed as soon as it moves on) name the Gaussians by uid, the ones the tracker
+saw and judged: they reach the master before the next job, and the tracker re-applies
+those issued after a job was submitted to that job's copy when it takes it. The Gaussians
+that job added are not touched: nobody has judged them yet. (Pruning by object id instead
+removed a stopped box's fresh probation copy on arrival, judged on the stale copy the
+tracker still had, so the box could never come back.)
 """
 from __future__ import annotations
 
@@ -22,6 +25,9 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+
+import torch
+from torch import Tensor
 
 from gassidy_core.config import LossConfig, MappingConfig
 from gassidy_core.gaussians import GaussianMap
@@ -47,16 +53,16 @@ class _Job:
     job: int
     keyframe: Keyframe
     excluded: set[int]
-    edits: list[frozenset[int]]
+    edits: list[Tensor]
     mapping_cfg: MappingConfig
     loss_cfg: LossConfig
 
 
-def apply_prune_edits(gmap: GaussianMap, edits: list[frozenset[int]]) -> int:
-    """Remove the Gaussians of each edit's object ids, in order; returns how many went."""
+def apply_prune_edits(gmap: GaussianMap, edits: list[Tensor]) -> int:
+    """Remove the Gaussians with each edit's uids (those still there); returns how many went."""
     removed = 0
-    for ids in edits:
-        mask = gmap.select_objects(ids)
+    for uids in edits:
+        mask = torch.isin(gmap.uids, uids)
         if bool(mask.any()):
             removed += gmap.prune(mask)
     return removed
@@ -74,7 +80,7 @@ class MapWorker:
         self.threaded = bool(threaded)
         self.team_threads = int(team_threads)
         self.n_submitted = 0
-        self._edits: list[tuple[int, frozenset[int]]] = []  # (jobs submitted when issued, ids)
+        self._edits: list[tuple[int, Tensor]] = []  # (jobs submitted when issued, uids)
         self._cond = threading.Condition()
         self._pending: _Job | None = None      # submitted, not yet finished
         self._done: MappingResult | None = None  # finished, not yet taken
@@ -98,13 +104,15 @@ class MapWorker:
         stats = self.mapper.initialize(self.master, kf)
         return (self.master.clone() if self.threaded else self.master), stats
 
-    def edit_prune_objects(self, ids: set[int]) -> None:
-        """Remove these objects' Gaussians from the master before the next job."""
+    def edit_prune(self, uids: Tensor) -> None:
+        """Remove the Gaussians with these uids (of the tracker's copy) from the master
+        before the next job; inline, at once."""
+        uids = uids.detach().clone()
         if self.threaded:
             with self._cond:
-                self._edits.append((self.n_submitted, frozenset(ids)))
+                self._edits.append((self.n_submitted, uids))
         else:
-            apply_prune_edits(self.master, [frozenset(ids)])
+            apply_prune_edits(self.master, [uids])
 
     def submit(self, kf: Keyframe, excluded: set[int], mapping_cfg: MappingConfig,
                loss_cfg: LossConfig) -> MappingResult | None:

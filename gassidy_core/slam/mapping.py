@@ -34,7 +34,8 @@ from gassidy_core.camera import Intrinsics
 from gassidy_core.config import LossConfig, MappingConfig
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import backproject_depth, se3_inverse
-from gassidy_core.render import RenderSettings, render_map
+from gassidy_core.render import RenderSettings, render, render_map
+from gassidy_core.render.culling import ViewSubset, in_view
 from gassidy_core.slam.losses import apply_exposure, isotropic_scale_regulariser, masked_loss
 
 # The paper's seeding factors (32 / 128 on TUM) are for 640x480 frames; at another
@@ -48,6 +49,12 @@ CARVE_WINDOW = 5
 # Seeded sigma as a fraction of the grid spacing (0.5 left visible gaps between splats).
 SEED_SIGMA_SPACING = 0.6
 EXPLAINED_DEPTH_FRAC = 0.05
+# mapping.seed_explained false: an explained pixel still gets the sparse seeding when its
+# rendered colour is off by more than this (mean absolute error over channels, 0-1).
+SEED_COLOUR_ERROR = 0.1
+# Mapping's poses are fixed, so its view culling needs a margin only for the means' drift
+# during a fit (lr_means 1e-4 x 40 iterations is millimetres): 2 cm and no rotation.
+MAP_VIEW_TRANSLATION_M = 0.02
 
 
 @dataclass
@@ -133,25 +140,58 @@ class Mapper:
 
     def unexplained(self, gmap: GaussianMap, kf: Keyframe, candidates: Tensor) -> Tensor:
         """[H, W] bool: the ``candidates`` pixels the map does not render well yet."""
+        return candidates & ~self.explained_pixels(gmap, kf)[0]
+
+    def explained_pixels(self, gmap: GaussianMap, kf: Keyframe) -> tuple[Tensor, Tensor]:
+        """([H, W] bool: the map renders the keyframe's pixel opaque at the observed depth,
+        [H, W] float: its colour error there, mean over channels after the keyframe's
+        exposure) from one render at the keyframe's pose."""
+        h, w = kf.depth_m.shape
         if len(gmap) == 0:
-            return candidates
+            return torch.zeros(h, w, dtype=torch.bool), torch.ones(h, w)
         with torch.no_grad():
-            out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
+            view = ViewSubset(gmap, kf.T_w2c, self.intrinsics, rotation_rad=0.0,
+                              translation_m=MAP_VIEW_TRANSLATION_M)
+            out = render(*view.params, kf.T_w2c, self.intrinsics, self.render_settings)
+            colour_error = (apply_exposure(out.color, *kf.exposure) - kf.rgb).abs().mean(-1)
         explained = (out.alpha > EXPLAINED_ALPHA) & ((out.depth - kf.depth_m).abs() < EXPLAINED_DEPTH_FRAC * kf.depth_m)
-        return candidates & ~explained
+        return explained, colour_error
 
     # ------------------------------------------------------------------ optimisation
 
     def _optimise(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
                   rng: torch.Generator, only_id: int | None = None, trainable: Tensor | None = None) -> float:
-        """Adam over the map on ``keyframes`` (the newest every other iteration).
+        """Adam on ``keyframes`` (the newest every other iteration) over the Gaussians that
+        can reach one of their views (:func:`~gassidy_core.render.culling.in_view`); the
+        rest of the map would draw nothing there and keeps its state, so the cost follows
+        the window, not the map's size.
 
         trainable: Tensor  # [N] bool: the only Gaussians that get updates (None = all)
         only_id            # fit only the pixels of this object (probation fit) instead of
                            # all pixels but the excluded objects'
         """
-        frozen = None if trainable is None else ~trainable
         if iters == 0 or len(gmap) == 0:
+            return float("nan")
+        seen = torch.zeros(len(gmap), dtype=torch.bool)
+        for kf in keyframes:
+            seen |= in_view(gmap.means, gmap.log_scales, kf.T_w2c, self.intrinsics, rotation_rad=0.0,
+                            translation_m=MAP_VIEW_TRANSLATION_M)
+        if not bool(seen.all()):
+            index = seen.nonzero().squeeze(1)
+            part = gmap.select(seen)
+            loss = self._optimise_all(part, keyframes, iters, excluded_now, rng, only_id,
+                                      None if trainable is None else trainable[index])
+            with torch.no_grad():
+                for name, t in gmap.parameters().items():
+                    t.index_copy_(0, index, getattr(part, name))
+            return loss
+        return self._optimise_all(gmap, keyframes, iters, excluded_now, rng, only_id, trainable)
+
+    def _optimise_all(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
+                      rng: torch.Generator, only_id: int | None, trainable: Tensor | None) -> float:
+        """:meth:`_optimise` on every Gaussian of ``gmap``."""
+        frozen = None if trainable is None else ~trainable
+        if len(gmap) == 0:
             return float("nan")
         c = self.cfg
         params = gmap.parameters()
@@ -237,12 +277,18 @@ class Mapper:
         n_dyn = gmap.prune(gmap.select_objects(excluded_now)) if excluded_now else 0
         n_carved = self.carve_free_space(gmap, kf)
         # SPEC §5: Gaussians from the keyframe's valid, non-dynamic pixels (1 in
-        # downsample_keyframe); plus, where the map does not explain the view yet (new or
-        # disoccluded surface), the first frame's density, so such regions are covered.
+        # downsample_keyframe; mapping.seed_explained); plus, where the map does not explain
+        # the view yet (new or disoccluded surface), the first frame's density, so such
+        # regions are covered. Without seed_explained the sparse grid only where the map
+        # has the surface but not its colour (detail it lacks): the map then grows with
+        # new surface and missing detail, not with every keyframe of a surface seen often.
         keep = self.usable_pixels(kf, excluded_now | kf.excluded_ids)
-        todo = self.unexplained(gmap, kf, keep)
+        explained, colour_error = self.explained_pixels(gmap, kf)
+        todo = keep & ~explained
         n_new = 0
-        for candidates, factor in ((keep, self.cfg.downsample_keyframe), (todo, self.cfg.downsample_first)):
+        sparse = keep if self.cfg.seed_explained else keep & explained & (colour_error > SEED_COLOUR_ERROR)
+        passes = [(sparse, self.cfg.downsample_keyframe), (todo, self.cfg.downsample_first)]
+        for candidates, factor in passes:
             if bool(candidates.any()):
                 new = self.seed_gaussians(kf, factor, candidates)
                 gmap.add(new)

@@ -396,6 +396,16 @@ class RunMetrics:
         self.exclusion.add(event.objects)
         if render_view is None or not self.images.due(event.frame):
             return None
+        return self.add_images(frame, event, instances, labels, render_view)
+
+    def images_due(self, frame_index: int) -> bool:
+        """Is this frame one of those the image scores are taken on (every ``every``-th)?"""
+        return self.images.due(frame_index)
+
+    def add_images(self, frame, event: FrameProcessed, instances: list[Instance] | None,
+                   labels: FrameLabels | None, render_view: Callable[[np.ndarray], Any]) -> ImageScores:
+        """The image scores of a due frame, rendered by ``render_view`` (a run with threaded
+        mapping calls this once the map holds every keyframe up to that frame)."""
         if labels is not None:
             dynamic, source = labels.moving & labels.present, "labels"
         else:

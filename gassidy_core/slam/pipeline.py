@@ -210,6 +210,7 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
     system = None
     prefetch = None
     frame: Frame | None = None
+    image_queue: list = []   # due frames whose image scores wait for their keyframes' map
     t_loop = time.perf_counter()
     try:
         system = (system_factory or _default_system)(cfg, dataset.intrinsics, bus, gt)
@@ -254,7 +255,10 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
                         timing["segmentation"] = seg_ms
                 event = system.process(frame, instances if cfg.slam.dynamic else None, flags=flags,
                                        timing_ms=timing, params_changed=changed)
-                metrics.add_frame(frame, event, instances, frame_labels, system.render_view)
+                metrics.add_frame(frame, event, instances, frame_labels)
+                if metrics.images_due(event.frame):
+                    image_queue.append((frame, event, instances, frame_labels, getattr(system, "n_keyframes", 0)))
+                _score_images(image_queue, metrics, system)
                 bar.update(1)
                 if event.ate_cm_so_far is not None:
                     bar.set_postfix_str(f"ATE {event.ate_cm_so_far:.2f} cm", refresh=False)
@@ -269,7 +273,7 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
         wall_s = time.perf_counter() - t_loop
         if prefetch is not None:
             prefetch.close()
-        summary_metrics = _finish(writer, bus, system, metrics, wall_s, interrupted, error)
+        summary_metrics = _finish(writer, bus, system, metrics, wall_s, interrupted, error, image_queue)
     if isinstance(fault, GassidyError):
         where = f"after {metrics.n_frames} of {n_total} frames of {dataset.name}"
         kind = type(fault) if isinstance(fault, DatasetError) else GassidyError
@@ -289,15 +293,31 @@ def _run_started(cfg: GassidyConfig, dataset: Dataset, n_frames: int) -> RunStar
         gt_poses_c2w=None if gt is None else np.asarray(gt.poses_c2w, np.float64))
 
 
+def _score_images(queue: list, metrics: RunMetrics, system, everything: bool = False) -> None:
+    """Image scores of the queued due frames whose keyframes are all in the map now (with
+    threaded mapping a keyframe's Gaussians arrive frames later; scoring a frame before then
+    would count the mapping thread's lag as a rendering error, e.g. black where fr1/rpy's
+    fast turn has just looked). ``everything``: the end of the run, score what is left."""
+    mapped = getattr(system, "n_keyframes_mapped", None)   # a system_factory's own system may not say
+    while queue and (everything or mapped is None or queue[0][4] <= mapped):
+        frame, event, instances, labels, _ = queue.pop(0)
+        metrics.add_images(frame, event, instances, labels, system.render_view)
+
+
 def _finish(writer: RunWriter, bus: EventBus, system, metrics: RunMetrics, wall_s: float,
-            interrupted: bool, error: str | None) -> dict[str, Any]:
+            interrupted: bool, error: str | None, image_queue: list | None = None) -> dict[str, Any]:
     """map.ply, metrics.json and RunFinished; each step guarded so the others still happen."""
     if system is not None:
         try:
-            system.finish()  # the keyframe being mapped on the mapping thread, if any
+            if hasattr(system, "finish"):
+                system.finish()  # the keyframe being mapped on the mapping thread, if any
         except Exception as exc:  # noqa: BLE001 - the map tracked so far is still written
             log.error("the last keyframe's mapping failed: %s", exc)
             error = error or f"mapping failed: {exc}"
+        try:
+            _score_images(image_queue or [], metrics, system, everything=True)
+        except Exception as exc:  # noqa: BLE001 - the other metrics still matter
+            log.error("image scores of the last frames could not be computed: %s", exc)
         try:
             writer.write_map(system.gaussians)
         except Exception as exc:  # noqa: BLE001 - the line files and metrics still matter

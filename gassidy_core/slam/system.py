@@ -28,6 +28,7 @@ from gassidy_core.data.frame import Frame
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import gaussian_covariances, nearest_rigid, se3_inverse, se3_log
 from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
+from gassidy_core.render.culling import ViewSubset
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify, combine_evidence, depth_conflicts
 from gassidy_core.slam.events import (
@@ -156,6 +157,7 @@ class SlamSystem:
         self.n_frames = 0                       # frames processed so far
         self._map_job_frame: int | None = None  # n_frames when the job being mapped was submitted
         self.mapping_wall_ms = 0.0              # the mapping thread's time on finished jobs
+        self.n_keyframes_mapped = 0             # keyframes whose Gaussians are in self.gaussians
         self.exposure = (0.0, 0.0)  # the last tracked frame's (log gain, bias), tracking.exposure
         self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
         self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
@@ -176,22 +178,23 @@ class SlamSystem:
     # ------------------------------------------------------------------ threads and mapping
 
     def _mapper_team(self) -> int:
-        """OpenMP threads of the mapping thread: half the cores (at least one), or
-        ``slam.threads`` when fixed."""
-        return self.cfg.slam.threads or max(1, usable_cores() // 2)
+        """OpenMP threads of mapping: fixed for a machine (``slam.threads``, else half the
+        cores on the mapping thread, all of them inline), because mapping's image sums
+        depend on the team size."""
+        if self.cfg.slam.threads > 0:
+            return self.cfg.slam.threads
+        cores = usable_cores()
+        return max(1, cores // 2) if self.cfg.mapping.threaded else cores
 
     def _tracker_team(self) -> int:
-        """OpenMP threads of the tracking thread for the next frame (:mod:`.threads`).
-        Deterministic: fixed (all cores, less the mapping thread's when threaded), since the
-        float sums depend on the team size. Otherwise the cores the machine leaves free."""
-        cfg = self.cfg
-        if cfg.slam.threads > 0:
-            return cfg.slam.threads
-        cores = self.threads.cores
-        reserved = self._mapper_team() if cfg.mapping.threaded else 0
-        if cfg.slam.deterministic:
-            return max(1, cores - reserved)
-        return max(1, self.threads.tracker_threads() - (reserved if self.map_worker.busy else 0))
+        """OpenMP threads of the tracking thread for the next frame (:mod:`.threads`): the
+        cores the machine leaves free, less the mapping thread's while it maps. Tracking's
+        result does not depend on it (the kernel's pose gradient is summed in fixed chunks,
+        the loss sums are serial; tested), so this follows the load in every mode."""
+        if self.cfg.slam.threads > 0:
+            return self.cfg.slam.threads
+        reserved = self._mapper_team() if self.cfg.mapping.threaded and self.map_worker.busy else 0
+        return self.threads.tracker_threads(reserved)
 
     def _take_map(self, timing: dict[str, float]) -> None:
         """Between frames, threaded: install the map of the keyframe being mapped once it is
@@ -217,6 +220,7 @@ class SlamSystem:
         self._publish_keyframe(kf, result.stats)
 
     def _publish_keyframe(self, kf: Keyframe, stats: MappingStats) -> None:
+        self.n_keyframes_mapped = kf.index + 1
         pose_c2w = se3_inverse(kf.T_w2c.to(torch.float64)).numpy()
         self.bus.publish(KeyframeAdded(kf.frame, kf.index, pose_c2w, stats.n_new, stats.n_pruned_dynamic,
                                        mapping_ms=stats.time_ms))
@@ -270,7 +274,9 @@ class SlamSystem:
         sel = g.select_objects(excluded) if excluded else torch.zeros(len(g), dtype=torch.bool)
         indicator = sel.to(g.colors.dtype)[:, None].expand(-1, 3).contiguous()
         with torch.no_grad():
-            out = render(g.means, g.quats, g.log_scales, indicator, g.opacity_logits, T_w2c.to(torch.float32),
+            view = ViewSubset(g, T_w2c.to(torch.float32), self.intrinsics)
+            means, quats, log_scales, _, opacity_logits = view.params
+            out = render(means, quats, log_scales, view.take(indicator), opacity_logits, T_w2c.to(torch.float32),
                          self.intrinsics, self.render_settings)
         unusable = (out.alpha < UNCOVERED_ALPHA).numpy()
         unusable |= (out.color[..., 0] > GHOST_ALPHA).numpy() & (id_image == 0)
@@ -420,7 +426,9 @@ class SlamSystem:
                 self.selector.reset()  # the seeding frame is the first keyframe
             kf = Keyframe(0, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam)
             t0 = time.perf_counter()
+            set_thread_team(self._mapper_team())
             self.gaussians, stats = self.map_worker.initialize(kf)
+            set_thread_team(threads)
             timing["mapping"] = (time.perf_counter() - t0) * 1e3
             last_render = self.render_view(se3_inverse(T).numpy())
         elif not no_map:
@@ -458,7 +466,8 @@ class SlamSystem:
             # Only probation copies (re-seeded at a keyframe after the exclusion): the
             # Gaussians an object had before it was excluded go on the next keyframe, as
             # pruning them at once left a hole where a person stood in the first map.
-            moved_on = {oid for oid in dyn_now & excluded if self.n_keyframes > self._excluded_at_keyframe.get(oid, 0)}
+            moved_on = {oid for oid in dyn_now & excluded
+                        if self.n_keyframes_mapped > self._excluded_at_keyframe.get(oid, 0)}
             timing["gmm"] = (time.perf_counter() - t0) * 1e3
             if excluded != excluded_before:  # newly excluded objects may leave ghosts too
                 tf = make_tracking_frame(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
@@ -530,6 +539,8 @@ class SlamSystem:
             self.n_keyframes += 1
             kf = Keyframe(self.n_keyframes - 1, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam,
                           set(excluded), self.exposure)
+            if not self.map_worker.threaded:
+                set_thread_team(self._mapper_team())
             result = self.map_worker.submit(kf, set(excluded), cfg.mapping, cfg.loss)
             if result is None:   # threaded: mapped while the next frames are tracked
                 self._map_job_frame = self.n_frames
@@ -544,9 +555,10 @@ class SlamSystem:
         if moved_on and not kdec.is_keyframe and cfg.mapping.prune_moved_on:
             # An excluded object judged dynamic again has moved on from its probation copy: it
             # would stand in the map as a ghost until the next keyframe, which re-seeds it.
-            if self.map_worker.threaded:
-                self.gaussians.prune(self.gaussians.select_objects(moved_on))
-            self.map_worker.edit_prune_objects(moved_on)
+            stale = self.gaussians.select_objects(moved_on)
+            self.map_worker.edit_prune(self.gaussians.uids[stale])
+            if self.map_worker.threaded:   # (inline, the edit pruned this very map)
+                self.gaussians.prune(stale)
 
         objects = []
         for oid in present:

@@ -13,10 +13,12 @@ cores processes other than this one kept busy since the last look (``/proc/stat`
 this process's own ``/proc/self/stat``), and :class:`ThreadBudget` gives the tracking
 thread the cores left over: with one core left it runs one thread, which never waits for
 a descheduled partner. While mapping runs on its own thread (``mapping.threaded``) that
-thread takes one core and the tracker one fewer.
+thread takes half the cores and the tracker the rest.
 
-``slam.threads`` > 0 fixes the count instead (every frame, whatever the load); on systems
-without ``/proc`` "auto" keeps every core the process may use.
+Tracking gives the same result with any team size, so this costs no reproducibility;
+mapping's team stays fixed per machine (its image sums depend on it). ``slam.threads`` > 0
+fixes both instead; on systems without ``/proc`` "auto" keeps every core the process may
+use.
 """
 from __future__ import annotations
 
@@ -96,9 +98,9 @@ class CpuShare:
 class ThreadBudget:
     """The tracking thread's team size for the next frame.
 
-    ``fixed`` > 0: always that many. Otherwise the usable cores, less one while mapping
-    runs on its own thread, less one when other processes kept a core busy over the last
-    frame (``BUSY_CORE``), and never below one."""
+    ``fixed`` > 0: always that many. Otherwise the usable cores, less those ``reserved``
+    for the mapping thread while it maps, less one per core other processes kept busy over
+    the last frame (from ``BUSY_CORE`` of one), and never below one."""
 
     def __init__(self, fixed: int = 0, cores: int | None = None, share: CpuShare | None = None):
         self.fixed = int(fixed)
@@ -106,15 +108,13 @@ class ThreadBudget:
         self.share = share or CpuShare()
         self.last_others = 0.0
 
-    def tracker_threads(self, mapping_busy: bool = False) -> int:
+    def tracker_threads(self, reserved: int = 0) -> int:
+        """``reserved``: cores another thread of this process needs now (mapping)."""
         if self.fixed > 0:
             return self.fixed
         self.last_others = self.share.others_busy()
-        free = self.cores - (1 if mapping_busy else 0)
+        free = self.cores - reserved
         if self.last_others >= BUSY_CORE:
             free -= max(1, int(self.last_others + 1 - BUSY_CORE))
         return max(1, free)
 
-    def mapper_threads(self) -> int:
-        """The mapping thread's team: one core (the tracker keeps the others)."""
-        return self.fixed if self.fixed > 0 else 1

@@ -29,6 +29,7 @@ from gassidy_core.data.resize import downscale_depth
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_exp
 from gassidy_core.render import RenderOutput, RenderSettings, render
+from gassidy_core.render.culling import ViewSubset
 from gassidy_core.slam.dynamics import LossFlows
 from gassidy_core.slam.losses import PixelSets, apply_exposure, component_losses, pixel_sets
 
@@ -101,7 +102,7 @@ class Tracker:
 
     def _optimise(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, weights: Tensor,
                   max_iters: int, tol: float | None, lr_decay: float = 1.0,
-                  exposure: tuple[float, float] = (0.0, 0.0)) -> PhaseResult:
+                  exposure: tuple[float, float] = (0.0, 0.0), lr_scale: float = 1.0) -> PhaseResult:
         """Minimise ``sum_c weights[c] * L_c`` over the pose; record every L_c per iteration.
 
         weights: Tensor  # [1 + M] 1 for the components that drive the pose, 0 otherwise
@@ -113,8 +114,8 @@ class Tracker:
         rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
         phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
         groups = [
-            {"params": [rho], "lr": self.cfg.lr_translation},
-            {"params": [phi], "lr": self.cfg.lr_rotation},
+            {"params": [rho], "lr": self.cfg.lr_translation * lr_scale},
+            {"params": [phi], "lr": self.cfg.lr_rotation * lr_scale},
         ]
         expo = torch.tensor(exposure, dtype=torch.float32)
         if self.cfg.exposure:
@@ -126,9 +127,9 @@ class Tracker:
         good_expo = expo.detach().clone()
         last_render = None
         converged = nonfinite = False
-        g = gmap
-        params = (g.means.detach(), g.quats.detach(), g.log_scales.detach(), g.colors.detach(),
-                  g.opacity_logits.detach())
+        # The Gaussians that can reach the view from around the start pose, once per phase.
+        subset = ViewSubset(gmap, T_start.to(torch.float32), frame.intrinsics)
+        params = subset.params
         used = weights > 0
 
         it = 0
@@ -172,6 +173,8 @@ class Tracker:
         final_expo = good_expo if fallback else expo.detach()
         T = se3_exp(final_xi) @ T_start
         losses = np.stack(history) if history else np.zeros((0, int(weights.numel())))
+        if last_render is not None:
+            last_render = subset.whole_map_output(last_render)
         return PhaseResult(T.detach(), it, losses, converged, nonfinite, last_render,
                            (time.perf_counter() - t0) * 1e3, (float(final_expo[0]), float(final_expo[1])))
 
@@ -179,10 +182,9 @@ class Tracker:
                         exposure: tuple[float, float] = (0.0, 0.0)) -> float:
         """The background loss L_B at one pose (no gradient): how well the map explains
         the frame from there. NaN when no background pixel is usable."""
-        g = gmap
         with torch.no_grad():
-            out = render(g.means, g.quats, g.log_scales, g.colors, g.opacity_logits, T_w2c.to(torch.float32),
-                         frame.intrinsics, self.render_settings)
+            subset = ViewSubset(gmap, T_w2c.to(torch.float32), frame.intrinsics)
+            out = render(*subset.params, T_w2c.to(torch.float32), frame.intrinsics, self.render_settings)
             depth_obs = torch.where(out.alpha > COVERED_ALPHA, frame.depth_m, torch.zeros_like(frame.depth_m))
             color = apply_exposure(out.color, *exposure) if self.cfg.exposure else out.color
             return float(component_losses(color, out.depth, frame.rgb, depth_obs, frame.sets, frame.lam)[0])
@@ -207,4 +209,4 @@ class Tracker:
         """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``."""
         weights = torch.tensor([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
         return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters, tol=self.cfg.fine_tol,
-                              lr_decay=self.cfg.fine_lr_decay, exposure=exposure)
+                              lr_decay=self.cfg.fine_lr_decay, exposure=exposure, lr_scale=self.cfg.fine_lr_scale)

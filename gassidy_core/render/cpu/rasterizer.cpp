@@ -51,6 +51,7 @@ constexpr float ALPHA_MIN = 1.0f / 255.0f;
 constexpr float ALPHA_MAX = 0.99f;
 constexpr float T_MIN = 1e-4f;
 constexpr float POWER_MIN = -30.0f;
+constexpr int64_t VIEW_CHUNK = 1024;  // Gaussians per partial sum of the pose gradient
 
 // Per-Gaussian projected record (floats), shared by forward and backward.
 enum ProjField {
@@ -585,18 +586,16 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
   const float* LS = log_scales.data_ptr<float>(); const float* V = viewmat.data_ptr<float>();
   const float Rv[9] = {V[0], V[1], V[2], V[4], V[5], V[6], V[8], V[9], V[10]};
 
-  const int nt = num_threads();
-  std::vector<double> view_acc((size_t)nt * 12, 0.0);  // per-thread dL/dRv (9) and dL/dt (3)
-#pragma omp parallel num_threads(nt)
-  {
-#ifdef _OPENMP
-    const int tid = omp_get_thread_num();
-#else
-    const int tid = 0;
-#endif
-    double* VA = view_acc.data() + (size_t)tid * 12;
-#pragma omp for schedule(static)
-    for (int64_t i = 0; i < N; ++i) {
+  // dL/dRv (9) and dL/dt (3) summed per fixed chunk of Gaussians, then the chunks in order:
+  // the pose gradient is the same whatever the thread count (per-thread partial sums made
+  // tracking depend on it by millimetres after a few frames).
+  const int64_t n_chunks = (N + VIEW_CHUNK - 1) / VIEW_CHUNK;
+  std::vector<double> view_acc((size_t)std::max<int64_t>(n_chunks, 1) * 12, 0.0);
+#pragma omp parallel for schedule(static) num_threads(num_threads())
+  for (int64_t chunk = 0; chunk < n_chunks; ++chunk) {
+    double* VA = view_acc.data() + (size_t)chunk * 12;
+    const int64_t i_end = std::min<int64_t>(N, (chunk + 1) * VIEW_CHUNK);
+    for (int64_t i = chunk * VIEW_CHUNK; i < i_end; ++i) {
       const float* P = PJ + i * P_STRIDE;
       if (P[P_VALID] == 0.0f) continue;
       const float* g = g2d.data() + i * G_STRIDE;
@@ -700,8 +699,8 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
   }
   if (need_view_grad) {
     float* GV = g_view.data_ptr<float>();
-    for (int t = 0; t < nt; ++t) {
-      const double* VA = view_acc.data() + (size_t)t * 12;
+    for (int64_t c = 0; c < n_chunks; ++c) {
+      const double* VA = view_acc.data() + (size_t)c * 12;
       for (int r = 0; r < 3; ++r) {
         for (int c = 0; c < 3; ++c) GV[4 * r + c] += (float)VA[3 * r + c];
         GV[4 * r + 3] += (float)VA[9 + r];
