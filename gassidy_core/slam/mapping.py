@@ -49,9 +49,6 @@ CARVE_WINDOW = 5
 # Seeded sigma as a fraction of the grid spacing (0.5 left visible gaps between splats).
 SEED_SIGMA_SPACING = 0.6
 EXPLAINED_DEPTH_FRAC = 0.05
-# mapping.seed_explained false: an explained pixel still gets the sparse seeding when its
-# rendered colour is off by more than this (mean absolute error over channels, 0-1).
-SEED_COLOUR_ERROR = 0.1
 # Mapping's poses are fixed, so its view culling needs a margin only for the means' drift
 # during a fit (lr_means 1e-4 x 40 iterations is millimetres): 2 cm and no rotation.
 MAP_VIEW_TRANSLATION_M = 0.02
@@ -139,23 +136,16 @@ class Mapper:
         return (kf.depth_m > 0) & ~torch.isin(kf.id_image, excluded)
 
     def unexplained(self, gmap: GaussianMap, kf: Keyframe, candidates: Tensor) -> Tensor:
-        """[H, W] bool: the ``candidates`` pixels the map does not render well yet."""
-        return candidates & ~self.explained_pixels(gmap, kf)[0]
-
-    def explained_pixels(self, gmap: GaussianMap, kf: Keyframe) -> tuple[Tensor, Tensor]:
-        """([H, W] bool: the map renders the keyframe's pixel opaque at the observed depth,
-        [H, W] float: its colour error there, mean over channels after the keyframe's
-        exposure) from one render at the keyframe's pose."""
-        h, w = kf.depth_m.shape
+        """[H, W] bool: the ``candidates`` pixels the map does not render well yet (not
+        opaque, or not at the observed depth), from one render at the keyframe's pose."""
         if len(gmap) == 0:
-            return torch.zeros(h, w, dtype=torch.bool), torch.ones(h, w)
+            return candidates
         with torch.no_grad():
             view = ViewSubset(gmap, kf.T_w2c, self.intrinsics, rotation_rad=0.0,
                               translation_m=MAP_VIEW_TRANSLATION_M)
             out = render(*view.params, kf.T_w2c, self.intrinsics, self.render_settings)
-            colour_error = (apply_exposure(out.color, *kf.exposure) - kf.rgb).abs().mean(-1)
         explained = (out.alpha > EXPLAINED_ALPHA) & ((out.depth - kf.depth_m).abs() < EXPLAINED_DEPTH_FRAC * kf.depth_m)
-        return explained, colour_error
+        return candidates & ~explained
 
     # ------------------------------------------------------------------ optimisation
 
@@ -279,15 +269,16 @@ class Mapper:
         # SPEC §5: Gaussians from the keyframe's valid, non-dynamic pixels (1 in
         # downsample_keyframe; mapping.seed_explained); plus, where the map does not explain
         # the view yet (new or disoccluded surface), the first frame's density, so such
-        # regions are covered. Without seed_explained the sparse grid only where the map
-        # has the surface but not its colour (detail it lacks): the map then grows with
-        # new surface and missing detail, not with every keyframe of a surface seen often.
+        # regions are covered. Without seed_explained only the latter: the map grows with
+        # new surface, not with every keyframe of a surface seen many times. (Also seeding
+        # explained pixels whose colour is off by > 0.1 was tried: crowd 3.74 against 3.42
+        # cm, synthetic walking no better; not kept.)
         keep = self.usable_pixels(kf, excluded_now | kf.excluded_ids)
-        explained, colour_error = self.explained_pixels(gmap, kf)
-        todo = keep & ~explained
+        todo = self.unexplained(gmap, kf, keep)
         n_new = 0
-        sparse = keep if self.cfg.seed_explained else keep & explained & (colour_error > SEED_COLOUR_ERROR)
-        passes = [(sparse, self.cfg.downsample_keyframe), (todo, self.cfg.downsample_first)]
+        passes = [(todo, self.cfg.downsample_first)]
+        if self.cfg.seed_explained:
+            passes.insert(0, (keep, self.cfg.downsample_keyframe))
         for candidates, factor in passes:
             if bool(candidates.any()):
                 new = self.seed_gaussians(kf, factor, candidates)
