@@ -45,7 +45,6 @@ class MappingResult:
     keyframe: Keyframe
     stats: MappingStats
     gmap: GaussianMap        # the master after the job (a copy when threaded)
-    finished_at: float = 0.0  # time.perf_counter() when the job ended
 
 
 @dataclass
@@ -94,13 +93,16 @@ class MapWorker:
     # ---------------------------------------------------------------- tracker side
 
     @property
-    def busy(self) -> bool:
-        """A job is submitted and its result not yet taken."""
+    def running(self) -> bool:
+        """The mapping thread is working on a job now (a finished job waiting to be taken
+        leaves its cores free)."""
         with self._cond:
-            return self._pending is not None or self._done is not None
+            return self._pending is not None
 
-    def initialize(self, kf: Keyframe) -> tuple[GaussianMap, MappingStats]:
+    def initialize(self, kf: Keyframe, mapping_cfg: MappingConfig,
+                   loss_cfg: LossConfig) -> tuple[GaussianMap, MappingStats]:
         """The first keyframe, inline (there is nothing to track against before it)."""
+        self.mapper.cfg, self.mapper.loss_cfg = mapping_cfg, loss_cfg
         stats = self.mapper.initialize(self.master, kf)
         return (self.master.clone() if self.threaded else self.master), stats
 
@@ -124,7 +126,7 @@ class MapWorker:
         if not self.threaded:
             self.mapper.cfg, self.mapper.loss_cfg = mapping_cfg, loss_cfg
             stats = self.mapper.add_keyframe(self.master, kf, excluded)
-            return MappingResult(job, kf, stats, self.master, time.perf_counter())
+            return MappingResult(job, kf, stats, self.master)
         with self._cond:
             if self._pending is not None or self._done is not None:
                 raise RuntimeError("a mapping job is still running; take its result first")
@@ -145,8 +147,8 @@ class MapWorker:
                 self._cond.wait()
             result, self._done = self._done, None
             if result is not None:
-                later = [ids for issued, ids in self._edits if issued > result.job]
-                self._edits = [(issued, ids) for issued, ids in self._edits if issued > result.job]
+                self._edits = [(issued, uids) for issued, uids in self._edits if issued > result.job]
+                later = [uids for _, uids in self._edits]
         self.raise_error()
         if result is not None:
             apply_prune_edits(result.gmap, later)
@@ -181,7 +183,7 @@ class MapWorker:
                 apply_prune_edits(self.master, job.edits)
                 self.mapper.cfg, self.mapper.loss_cfg = job.mapping_cfg, job.loss_cfg
                 stats = self.mapper.add_keyframe(self.master, job.keyframe, job.excluded)
-                result = MappingResult(job.job, job.keyframe, stats, self.master.clone(), time.perf_counter())
+                result = MappingResult(job.job, job.keyframe, stats, self.master.clone())
             except BaseException as exc:  # noqa: BLE001 - handed to the tracker thread
                 log.exception("mapping of keyframe %d failed", job.keyframe.index)
                 with self._cond:

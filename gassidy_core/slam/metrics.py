@@ -380,13 +380,11 @@ class RunMetrics:
     def n_frames(self) -> int:
         return len(self.timestamps)
 
-    def add_frame(self, frame, event: FrameProcessed, instances: list[Instance] | None,
-                  labels: FrameLabels | None = None,
-                  render_view: Callable[[np.ndarray], Any] | None = None) -> ImageScores | None:
+    def add_frame(self, frame, event: FrameProcessed, labels: FrameLabels | None = None) -> None:
         """One processed frame: its input (``frame``: gassidy_core.data.Frame), the core's
-        ``event``, the instances the segmenter gave (None: none), its ground-truth labels
-        and ``render_view(pose_c2w) -> RenderOutput`` of the current map. Returns the image
-        scores when this frame was due for them."""
+        ``event`` and its ground-truth labels. The image scores of a due frame
+        (:meth:`images_due`) come separately, from :meth:`add_images`, once the map holds
+        the frame's keyframes."""
         self.timestamps.append(float(event.timestamp))
         self.poses_c2w.append(np.asarray(event.pose_c2w, dtype=np.float64).copy())
         self.stages.add(event.timing_ms)
@@ -394,9 +392,6 @@ class RunMetrics:
             self.flag_counts[flag] = self.flag_counts.get(flag, 0) + 1
         self.decisions.add(event.frame, frame.stem, event.objects, labels)
         self.exclusion.add(event.objects)
-        if render_view is None or not self.images.due(event.frame):
-            return None
-        return self.add_images(frame, event, instances, labels, render_view)
 
     def images_due(self, frame_index: int) -> bool:
         """Is this frame one of those the image scores are taken on (every ``every``-th)?"""
@@ -404,8 +399,9 @@ class RunMetrics:
 
     def add_images(self, frame, event: FrameProcessed, instances: list[Instance] | None,
                    labels: FrameLabels | None, render_view: Callable[[np.ndarray], Any]) -> ImageScores:
-        """The image scores of a due frame, rendered by ``render_view`` (a run with threaded
-        mapping calls this once the map holds every keyframe up to that frame)."""
+        """The image scores of a due frame: ``instances`` as the segmenter gave them (None:
+        none), ``render_view(pose_c2w) -> RenderOutput`` of a map that holds every keyframe
+        up to that frame."""
         if labels is not None:
             dynamic, source = labels.moving & labels.present, "labels"
         else:

@@ -255,9 +255,9 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
                         timing["segmentation"] = seg_ms
                 event = system.process(frame, instances if cfg.slam.dynamic else None, flags=flags,
                                        timing_ms=timing, params_changed=changed)
-                metrics.add_frame(frame, event, instances, frame_labels)
+                metrics.add_frame(frame, event, frame_labels)
                 if metrics.images_due(event.frame):
-                    image_queue.append((frame, event, instances, frame_labels, getattr(system, "n_keyframes", 0)))
+                    image_queue.append((frame, event, instances, frame_labels))
                 _score_images(image_queue, metrics, system)
                 bar.update(1)
                 if event.ate_cm_so_far is not None:
@@ -299,8 +299,8 @@ def _score_images(queue: list, metrics: RunMetrics, system, everything: bool = F
     would count the mapping thread's lag as a rendering error, e.g. black where fr1/rpy's
     fast turn has just looked). ``everything``: the end of the run, score what is left."""
     mapped = getattr(system, "n_keyframes_mapped", None)   # a system_factory's own system may not say
-    while queue and (everything or mapped is None or queue[0][4] <= mapped):
-        frame, event, instances, labels, _ = queue.pop(0)
+    while queue and (everything or mapped is None or queue[0][1].n_keyframes <= mapped):
+        frame, event, instances, labels = queue.pop(0)
         metrics.add_images(frame, event, instances, labels, system.render_view)
 
 

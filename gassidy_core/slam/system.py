@@ -44,7 +44,7 @@ from gassidy_core.slam.losses import adaptive_lambda
 from gassidy_core.slam.odometry import Reference, align_frame
 from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
 from gassidy_core.slam.map_worker import MappingResult, MapWorker
-from gassidy_core.slam.threads import ThreadBudget, set_thread_team, usable_cores
+from gassidy_core.slam.threads import ThreadBudget, set_thread_team, thread_team, usable_cores
 from gassidy_core.slam.tracking import PhaseResult, Tracker, make_tracking_frame, resize_ids
 
 log = logging.getLogger("gassidy.slam")
@@ -170,8 +170,6 @@ class SlamSystem:
         self.cfg = cfg
         self.render_settings = RenderSettings.from_config(cfg.render)
         self.tracker = Tracker(cfg.tracking, self.render_settings)
-        if hasattr(self, "mapper"):
-            self.mapper.cfg, self.mapper.loss_cfg = cfg.mapping, cfg.loss
         if hasattr(self, "lifecycle"):
             self.lifecycle.static_frames_to_return = cfg.dynamics.static_frames_to_return
 
@@ -193,7 +191,7 @@ class SlamSystem:
         the loss sums are serial; tested), so this follows the load in every mode."""
         if self.cfg.slam.threads > 0:
             return self.cfg.slam.threads
-        reserved = self._mapper_team() if self.cfg.mapping.threaded and self.map_worker.busy else 0
+        reserved = self._mapper_team() if self.map_worker.threaded and self.map_worker.running else 0
         return self.threads.tracker_threads(reserved)
 
     def _take_map(self, timing: dict[str, float]) -> None:
@@ -202,12 +200,12 @@ class SlamSystem:
         handed over (waiting for it if need be), so every run tracks on the same maps."""
         if self._map_job_frame is None:
             return
-        due = self.cfg.slam.deterministic and self.n_frames >= self._map_job_frame + self.cfg.mapping.join_frames
-        if self.cfg.slam.deterministic and not due:
+        wait = self.cfg.slam.deterministic
+        if wait and self.n_frames < self._map_job_frame + self.cfg.mapping.join_frames:
             return
         t0 = time.perf_counter()
-        result = self.map_worker.take(wait=due)
-        if due:
+        result = self.map_worker.take(wait=wait)
+        if wait:
             timing["map_wait"] = (time.perf_counter() - t0) * 1e3
         if result is not None:
             self._install_map(result)
@@ -426,9 +424,8 @@ class SlamSystem:
                 self.selector.reset()  # the seeding frame is the first keyframe
             kf = Keyframe(0, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam)
             t0 = time.perf_counter()
-            set_thread_team(self._mapper_team())
-            self.gaussians, stats = self.map_worker.initialize(kf)
-            set_thread_team(threads)
+            with thread_team(self._mapper_team()):
+                self.gaussians, stats = self.map_worker.initialize(kf, cfg.mapping, cfg.loss)
             timing["mapping"] = (time.perf_counter() - t0) * 1e3
             last_render = self.render_view(se3_inverse(T).numpy())
         elif not no_map:
@@ -539,9 +536,9 @@ class SlamSystem:
             self.n_keyframes += 1
             kf = Keyframe(self.n_keyframes - 1, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam,
                           set(excluded), self.exposure)
-            if not self.map_worker.threaded:
-                set_thread_team(self._mapper_team())
-            result = self.map_worker.submit(kf, set(excluded), cfg.mapping, cfg.loss)
+            # Inline, mapping runs here on its own fixed team (its sums depend on the size).
+            with thread_team(self._mapper_team() if not self.map_worker.threaded else threads):
+                result = self.map_worker.submit(kf, set(excluded), cfg.mapping, cfg.loss)
             if result is None:   # threaded: mapped while the next frames are tracked
                 self._map_job_frame = self.n_frames
                 timing["mapping_handoff"] = (time.perf_counter() - t0) * 1e3

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 # Another process busy on at least this many cores on average (over the last frame) takes
@@ -47,6 +48,19 @@ def set_thread_team(n: int) -> None:
 
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+
+
+@contextmanager
+def thread_team(n: int):
+    """``set_thread_team(n)`` for the ``with`` block, the calling thread's team after it."""
+    import torch
+
+    before = torch.get_num_threads()
+    set_thread_team(n)
+    try:
+        yield
+    finally:
+        set_thread_team(before)
 
 
 def _read_proc() -> tuple[int, int] | None:
@@ -106,15 +120,14 @@ class ThreadBudget:
         self.fixed = int(fixed)
         self.cores = cores or usable_cores()
         self.share = share or CpuShare()
-        self.last_others = 0.0
 
     def tracker_threads(self, reserved: int = 0) -> int:
         """``reserved``: cores another thread of this process needs now (mapping)."""
         if self.fixed > 0:
             return self.fixed
-        self.last_others = self.share.others_busy()
+        others = self.share.others_busy()
         free = self.cores - reserved
-        if self.last_others >= BUSY_CORE:
-            free -= max(1, int(self.last_others + 1 - BUSY_CORE))
+        if others >= BUSY_CORE:
+            free -= max(1, int(others + 1 - BUSY_CORE))
         return max(1, free)
 
