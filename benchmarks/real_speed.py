@@ -54,7 +54,7 @@ def run_mode(ds, frames, overrides: list[str], baseline: bool) -> dict:
     cfg = load_config(default_config_name(ds.root), overrides + (["slam.dynamic=false"] if baseline else []))
     system = SlamSystem(cfg, f0.intrinsics)
     stages: dict[str, float] = {}
-    totals, threads = [], []
+    totals, threads, fine_iters = [], [], []
     seen: dict[str, int] = {}
     excl: dict[str, int] = {}
     t0 = time.perf_counter()
@@ -63,6 +63,7 @@ def run_mode(ds, frames, overrides: list[str], baseline: bool) -> dict:
         for k, v in ev.timing_ms.items():
             stages[k] = stages.get(k, 0.0) + v
         totals.append(ev.timing_ms["total"])
+        fine_iters.append(ev.iterations[1])
         threads.append(getattr(ev, "threads", 0))  # (0: a version without thread budgets)
         for o in ev.objects:
             seen[o.class_name] = seen.get(o.class_name, 0) + 1
@@ -85,6 +86,7 @@ def run_mode(ds, frames, overrides: list[str], baseline: bool) -> dict:
         "first_frames_ms": round(statistics.fmean(totals[1:1 + half]), 0),
         "last_frames_ms": round(statistics.fmean(totals[-half:]), 0),
         "threads": sorted(set(threads)),
+        "fine_iterations_mean": round(statistics.fmean(fine_iters), 1),
         "excluded": {c: round(excl[c] / seen[c], 3) for c in sorted(seen)} if not baseline else {},
     }
 

@@ -55,15 +55,25 @@ def test_nonfinite_loss_keeps_the_last_finite_pose(static_map, monkeypatch):
     cfg, gmap, tf, T_gt = static_map
     import gassidy_core.slam.tracking as tracking
 
-    calls = {"n": 0}
-    real = tracking.component_losses
+    real = tracking.pose_loss
 
-    def breaks_on_third(*args, **kwargs):
-        calls["n"] += 1
-        out = real(*args, **kwargs)
-        return out * float("inf") if calls["n"] == 3 else out
+    class BreaksOnThird:
+        def __init__(self, *args):
+            self.inner, self.calls = real(*args), 0
 
-    monkeypatch.setattr(tracking, "component_losses", breaks_on_third)
+        def evaluate(self, xi, T, expo):
+            self.calls += 1
+            out = self.inner.evaluate(xi, T, expo)
+            return out * float("inf") if self.calls == 3 else out
+
+        def gradient(self, weights):
+            return self.inner.gradient(weights)
+
+        @property
+        def output(self):
+            return self.inner.output
+
+    monkeypatch.setattr(tracking, "pose_loss", BreaksOnThird)
     T0 = se3_exp(torch.tensor([0.01, 0, 0, 0, 0, 0], dtype=torch.float64)) @ T_gt
     res = Tracker(cfg.tracking, RenderSettings()).fine(gmap, T0, tf, set())
     assert res.nonfinite and res.iterations == 3

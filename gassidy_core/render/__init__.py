@@ -24,9 +24,12 @@ from gassidy_core.render import gsplat_backend as _gsplat
 from gassidy_core.render.model import RawRender, RenderSettings
 from gassidy_core.render.reference import rasterize_reference
 
-__all__ = ["RenderOutput", "RenderSettings", "render", "render_map", "resolve_backend"]
+__all__ = ["DEPTH_ALPHA_MIN", "RenderOutput", "expected_depth", "RenderSettings", "render", "render_map", "resolve_backend"]
 
 log = logging.getLogger("gassidy.render")
+
+#: Expected depth is sum(w z) / sum(w) where sum(w) exceeds this, else 0.
+DEPTH_ALPHA_MIN = 1e-4
 _warned: set[str] = set()
 
 
@@ -44,6 +47,12 @@ class RenderOutput:
     @property
     def visible(self) -> Tensor:  # [N] bool
         return self.visible_counts > 0
+
+
+def expected_depth(depth_acc: Tensor, alpha: Tensor) -> Tensor:
+    """sum(w z) / sum(w) [H, W], 0 where almost nothing was rendered (the clamp keeps the
+    division, and its gradient, stable there)."""
+    return torch.where(alpha > DEPTH_ALPHA_MIN, depth_acc / alpha.clamp_min(DEPTH_ALPHA_MIN), torch.zeros_like(alpha))
 
 
 def _warn_once(key: str, message: str) -> None:
@@ -125,9 +134,7 @@ def render(
             counts = torch.zeros(N, dtype=torch.int32, device=counts.device).index_copy_(0, keep, counts)
     if n_rejected:
         _warn_once("nonfinite", f"render: dropped {n_rejected} Gaussians with non-finite parameters")
-    # Expected depth; the clamp keeps the division stable where almost nothing was rendered.
-    depth = torch.where(raw.alpha > 1e-4, raw.depth_acc / raw.alpha.clamp_min(1e-4), torch.zeros_like(raw.alpha))
-    return RenderOutput(raw.color, depth, raw.alpha, counts, backend, n_rejected)
+    return RenderOutput(raw.color, expected_depth(raw.depth_acc, raw.alpha), raw.alpha, counts, backend, n_rejected)
 
 
 def render_map(gaussians, viewmat: Tensor, intrinsics: Intrinsics, settings: RenderSettings | None = None) -> RenderOutput:

@@ -50,6 +50,42 @@ class _RasterizeCPU(torch.autograd.Function):
         )
 
 
+def camera_args(intrinsics: Intrinsics, settings: RenderSettings) -> tuple:
+    """The kernel's camera and render arguments, in its order."""
+    return (
+        float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
+        int(intrinsics.width), int(intrinsics.height), float(settings.near_m), float(settings.eps2d),
+        list(clamp_limits(intrinsics)), [float(v) for v in settings.background],
+    )
+
+
+class PoseOnlyRender:
+    """One render for pose optimisation, without autograd: the forward's raw images, and
+    the gradient of a loss on them with respect to the world-to-camera matrix only (the
+    map's gradients are never formed). The tracker runs this tens of times per frame;
+    through autograd each iteration also paid for a graph of a few dozen small ops.
+
+    params: the five map tensors, float32 contiguous and detached (a ViewSubset's)
+    """
+
+    def __init__(self, params: tuple[Tensor, ...], viewmat: Tensor, intrinsics: Intrinsics, settings: RenderSettings):
+        self.ext = load_extension()
+        self.params = params
+        self.viewmat = viewmat.detach().float().contiguous()
+        self.cam_args = camera_args(intrinsics, settings)
+        (self.color, self.depth_acc, self.alpha, self.counts, self._proj, self._tile_offsets, self._isect_gauss,
+         self._final_T, self._last, rejected) = self.ext.forward(*params, self.viewmat, *self.cam_args)
+        self.n_rejected = int(rejected[0])
+
+    def viewmat_gradient(self, grad_color: Tensor, grad_depth_acc: Tensor, grad_alpha: Tensor) -> Tensor:
+        """dL/d viewmat [4, 4] from dL/d color [H, W, 3], dL/d depth_acc and dL/d alpha [H, W]."""
+        means, quats, log_scales = self.params[:3]
+        grads = self.ext.backward(means, quats, log_scales, self.viewmat, self._proj, self._tile_offsets,
+                                  self._isect_gauss, self._final_T, self._last, grad_color, grad_depth_acc,
+                                  grad_alpha, *self.cam_args, False, True)
+        return grads[5]
+
+
 def rasterize_cpu(
     means: Tensor,           # [N, 3]
     quats: Tensor,           # [N, 4]
@@ -63,11 +99,7 @@ def rasterize_cpu(
     """Render with the compiled kernel (float32; inputs of other dtypes are converted and
     gradients flow back through the conversion). Gaussians with a non-finite parameter or
     a zero quaternion are skipped by the kernel and counted in ``n_rejected``."""
-    cam_args = (
-        float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
-        int(intrinsics.width), int(intrinsics.height), float(settings.near_m), float(settings.eps2d),
-        list(clamp_limits(intrinsics)), [float(v) for v in settings.background],
-    )
+    cam_args = camera_args(intrinsics, settings)
     args = [t.float().contiguous() for t in (means, quats, log_scales, colors, opacity_logits, viewmat)]
     color, depth_acc, alpha, counts, rejected = _RasterizeCPU.apply(*args, cam_args)
     return RawRender(color, depth_acc, alpha, counts, int(rejected[0]))

@@ -37,6 +37,7 @@ __all__ = [
     "PixelSets",
     "pixel_sets",
     "component_losses",
+    "combine_set_sums",
     "masked_loss",
     "isotropic_scale_regulariser",
     "apply_exposure",
@@ -112,7 +113,7 @@ def _pixel_terms(rendered_rgb: Tensor, rendered_depth: Tensor, rgb: Tensor, dept
     return torch.stack([pho.to(geo.dtype), geo, validf, ones], dim=-1).reshape(-1, 4)
 
 
-def _combine(sums: Tensor, lam: float) -> Tensor:
+def combine_set_sums(sums: Tensor, lam: float) -> Tensor:
     """L per set from its segment sums.
 
     sums: Tensor  # [K, 4] (sum colour error, sum depth error, n valid, n pixels)
@@ -248,7 +249,7 @@ def component_losses(
         raise ValueError(f"component_losses: masks are {sets.shape[0]}x{sets.shape[1]}, the images {h}x{w}")
     if sets.slots is not None and _use_compiled(rendered_rgb, rendered_depth, rgb, depth):
         sums = _SegmentSums.apply(rendered_rgb, rendered_depth, rgb, depth, sets.slots, sets.n_objects + 1)
-        return _combine(sums.to(rendered_depth.dtype), lam)
+        return combine_set_sums(sums.to(rendered_depth.dtype), lam)
     terms = _pixel_terms(rendered_rgb, rendered_depth, rgb, depth)  # [HW, 4]
     if sets.member is not None:
         # One matrix product gives every set's sums; overlapping masks count in each.
@@ -256,7 +257,7 @@ def component_losses(
     else:
         slots = sets.slots.to(terms.device)
         sums = terms.new_zeros(sets.n_objects + 2, 4).index_add_(0, slots, terms)[:-1]  # drop "other"
-    return _combine(sums, lam)
+    return combine_set_sums(sums, lam)
 
 
 #: Set False to force the PyTorch path (the tests compare the two).
@@ -332,7 +333,7 @@ def masked_loss(
         sums = terms.sum(dim=0)
     if float(sums[3].detach()) == 0:
         return terms.sum() * 0.0
-    return _combine(sums[None], lam)[0]
+    return combine_set_sums(sums[None], lam)[0]
 
 
 def isotropic_scale_regulariser(log_scales: Tensor) -> Tensor:

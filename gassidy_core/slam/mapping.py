@@ -150,14 +150,14 @@ class Mapper:
     # ------------------------------------------------------------------ optimisation
 
     def _optimise(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
-                  rng: torch.Generator, only_id: int | None = None, trainable: Tensor | None = None) -> float:
+                  rng: torch.Generator, only_ids: set[int] | None = None, trainable: Tensor | None = None) -> float:
         """Adam on ``keyframes`` (the newest every other iteration) over the Gaussians that
         can reach one of their views (:func:`~gassidy_core.render.culling.in_view`); the
         rest of the map would draw nothing there and keeps its state, so the cost follows
         the window, not the map's size.
 
         trainable: Tensor  # [N] bool: the only Gaussians that get updates (None = all)
-        only_id            # fit only the pixels of this object (probation fit) instead of
+        only_ids           # fit only the pixels of these objects (probation fit) instead of
                            # all pixels but the excluded objects'
         """
         if iters == 0 or len(gmap) == 0:
@@ -169,16 +169,16 @@ class Mapper:
         if not bool(seen.all()):
             index = seen.nonzero().squeeze(1)
             part = gmap.select(seen)
-            loss = self._optimise_all(part, keyframes, iters, excluded_now, rng, only_id,
+            loss = self._optimise_all(part, keyframes, iters, excluded_now, rng, only_ids,
                                       None if trainable is None else trainable[index])
             with torch.no_grad():
                 for name, t in gmap.parameters().items():
                     t.index_copy_(0, index, getattr(part, name))
             return loss
-        return self._optimise_all(gmap, keyframes, iters, excluded_now, rng, only_id, trainable)
+        return self._optimise_all(gmap, keyframes, iters, excluded_now, rng, only_ids, trainable)
 
     def _optimise_all(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
-                      rng: torch.Generator, only_id: int | None, trainable: Tensor | None) -> float:
+                      rng: torch.Generator, only_ids: set[int] | None, trainable: Tensor | None) -> float:
         """:meth:`_optimise` on every Gaussian of ``gmap``."""
         frozen = None if trainable is None else ~trainable
         if len(gmap) == 0:
@@ -203,8 +203,8 @@ class Mapper:
                 int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
             out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
             color = apply_exposure(out.color, *kf.exposure)
-            if only_id is not None:
-                ids, excl = (kf.id_image == only_id).to(torch.int64), {0}
+            if only_ids is not None:
+                ids, excl = torch.isin(kf.id_image, torch.tensor(sorted(only_ids))).to(torch.int64), {0}
             else:
                 ids, excl = kf.id_image, excluded_now | kf.excluded_ids
             loss = masked_loss(color, out.depth, kf.rgb, kf.depth_m, kf.lam, ids, exclude_ids=excl)
@@ -228,24 +228,29 @@ class Mapper:
     def _seed_probation(self, gmap: GaussianMap, kf: Keyframe, excluded_now: set[int]) -> int:
         """Excluded objects, re-seeded from this keyframe's pixels and fitted to them alone.
 
-        The fit renders the whole map on the whole frame (what lies behind the object still
-        shows at its edges) and updates only the new Gaussians. Rendering only the object's
+        The fit renders the whole map on the whole frame (what lies behind an object still
+        shows at its edges) and updates only the new Gaussians, all objects in one fit on
+        the union of their pixels: each object's Gaussians reach only its own pixels, and
+        Adam's steps do not depend on the scale of a parameter's gradient, so one joint fit
+        does what one fit per object did at 1/k of the cost (the mapping thread's largest
+        item on crowd, with two or three people excluded). Rendering only the objects'
         bounding box was tried: the projection's guard band depends on the image size, so
         the result differed enough to keep a stopped box excluded (tests/test_slam_e2e.py).
         """
-        n_new = 0
+        first_new = len(gmap)
+        fitted: set[int] = set()
         for oid in sorted(excluded_now):
             candidates = (kf.id_image == oid) & (kf.depth_m > 0)
             if not bool(candidates.any()):
                 continue
-            new = self.seed_gaussians(kf, max(1, self.cfg.downsample_first // 4), candidates)
-            first_new = len(gmap)
-            gmap.add(new)
-            n_new += len(new)
+            gmap.add(self.seed_gaussians(kf, max(1, self.cfg.downsample_first // 4), candidates))
+            fitted.add(oid)
+        n_new = len(gmap) - first_new
+        if n_new:
             trainable = torch.zeros(len(gmap), dtype=torch.bool)
             trainable[first_new:] = True
-            rng = torch.Generator().manual_seed(self.seed * 104729 + kf.index * 31 + oid)
-            self._optimise(gmap, [kf], self.cfg.iters, set(), rng, only_id=oid, trainable=trainable)
+            rng = torch.Generator().manual_seed(self.seed * 104729 + kf.index * 31)
+            self._optimise(gmap, [kf], self.cfg.iters, set(), rng, only_ids=fitted, trainable=trainable)
         return n_new
 
     # ------------------------------------------------------------------ entry points

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -28,12 +29,11 @@ from gassidy_core.config import TrackingConfig
 from gassidy_core.data.resize import downscale_depth
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_exp
-from gassidy_core.render import RenderOutput, RenderSettings, render
+from gassidy_core.render import RenderOutput, RenderSettings
 from gassidy_core.render.culling import ViewSubset
 from gassidy_core.slam.dynamics import LossFlows
-from gassidy_core.slam.losses import PixelSets, apply_exposure, component_losses, pixel_sets
-
-COVERED_ALPHA = 0.5
+from gassidy_core.slam.losses import PixelSets, pixel_sets
+from gassidy_core.slam.pose_loss import pose_loss
 EXPOSURE_LR = 0.01  # Adam rate of the exposure (a, b), as MonoGS's tracking
 
 
@@ -83,6 +83,14 @@ def make_tracking_frame(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.nd
     )
 
 
+def tracking_pyramid(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.ndarray, object_ids: list[int],
+                     intrinsics: Intrinsics, lam: float, scale: float, levels: int) -> list[TrackingFrame]:
+    """The frame at ``scale`` and ``levels - 1`` halvings below it, finest first; each
+    level is downscaled from the processing-resolution frame itself."""
+    return [make_tracking_frame(rgb_u8, depth_m, id_image, object_ids, intrinsics, lam, scale / 2 ** k)
+            for k in range(levels)]
+
+
 @dataclass
 class PhaseResult:
     T_w2c: Tensor                       # [4, 4] float64, the pose after the phase
@@ -111,37 +119,31 @@ class Tracker:
         t0 = time.perf_counter()
         T_start = T_start.to(torch.float64)
         # Translation and rotation as two tensors so each gets its own Adam learning rate.
-        rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
-        phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        rho = torch.zeros(3, dtype=torch.float64)
+        phi = torch.zeros(3, dtype=torch.float64)
         groups = [
             {"params": [rho], "lr": self.cfg.lr_translation * lr_scale},
             {"params": [phi], "lr": self.cfg.lr_rotation * lr_scale},
         ]
         expo = torch.tensor(exposure, dtype=torch.float32)
         if self.cfg.exposure:
-            expo.requires_grad_(True)
             groups.append({"params": [expo], "lr": EXPOSURE_LR})
         optim = torch.optim.Adam(groups)
         history: list[np.ndarray] = []
         good_xi = torch.zeros(6, dtype=torch.float64)  # last pose whose loss was finite
-        good_expo = expo.detach().clone()
-        last_render = None
+        good_expo = expo.clone()
         converged = nonfinite = False
         # The Gaussians that can reach the view from around the start pose, once per phase.
         subset = ViewSubset(gmap, T_start.to(torch.float32), frame.intrinsics)
-        params = subset.params
+        objective = pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
+                              self.render_settings, self.cfg.exposure)
         used = weights > 0
 
         it = 0
         for it in range(1, max_iters + 1):
             xi = torch.cat([rho, phi])
-            viewmat = (se3_exp(xi) @ T_start).to(torch.float32)
-            out = render(*params, viewmat, frame.intrinsics, self.render_settings)
-            depth_obs = torch.where(out.alpha.detach() > COVERED_ALPHA, frame.depth_m, torch.zeros_like(frame.depth_m))
-            color = apply_exposure(out.color, expo[0], expo[1]) if self.cfg.exposure else out.color
-            comp = component_losses(color, out.depth, frame.rgb, depth_obs, frame.sets, frame.lam)
-            history.append(comp.detach().double().numpy())
-            last_render = out
+            comp = objective.evaluate(xi, T_start, (float(expo[0]), float(expo[1])))
+            history.append(comp.numpy().copy())
             driving = comp[used]
             # NaN = an empty pixel set (no evidence, contributes nothing); inf = broken.
             if torch.isinf(driving).any():
@@ -149,33 +151,32 @@ class Tracker:
                 break
             if torch.isnan(driving).all():
                 break  # no pixel of the driving components: nothing to optimise on
-            good_xi = xi.detach().clone()
-            good_expo = expo.detach().clone()
-            loss = (torch.nan_to_num(comp, nan=0.0) * weights).sum()
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            if not all(bool(torch.isfinite(t.grad).all()) for g in groups for t in g["params"]):
+            good_xi, good_expo = xi, expo.clone()
+            g_xi, g_expo = objective.gradient(weights)
+            if not (bool(torch.isfinite(g_xi).all()) and bool(torch.isfinite(g_expo).all())):
                 nonfinite = True
                 break
+            rho.grad, phi.grad, expo.grad = g_xi[:3].clone(), g_xi[3:].clone(), g_expo.to(expo.dtype)
             optim.step()
             if lr_decay != 1.0:
                 # Adam's steps stay near the learning rate however close the optimum is;
                 # shrinking it lets the fine phase settle instead of jittering around it.
                 for group in optim.param_groups:
                     group["lr"] *= lr_decay
-            if tol is not None and float((torch.cat([rho, phi]).detach() - good_xi).norm()) < tol:
+            if tol is not None and float((torch.cat([rho, phi]) - good_xi).norm()) < tol:
                 converged = True
                 break
         # A phase that ran out normally keeps its last step; one that hit a non-finite loss
         # falls back to the last pose with a finite loss.
         fallback = nonfinite or not history
-        final_xi = good_xi if fallback else torch.cat([rho, phi]).detach()
-        final_expo = good_expo if fallback else expo.detach()
+        final_xi = good_xi if fallback else torch.cat([rho, phi])
+        final_expo = good_expo if fallback else expo
         T = se3_exp(final_xi) @ T_start
         losses = np.stack(history) if history else np.zeros((0, int(weights.numel())))
+        last_render = objective.output
         if last_render is not None:
             last_render = subset.whole_map_output(last_render)
-        return PhaseResult(T.detach(), it, losses, converged, nonfinite, last_render,
+        return PhaseResult(T, it, losses, converged, nonfinite, last_render,
                            (time.perf_counter() - t0) * 1e3, (float(final_expo[0]), float(final_expo[1])))
 
     def background_loss(self, gmap: GaussianMap, T_w2c: Tensor, frame: TrackingFrame,
@@ -184,10 +185,9 @@ class Tracker:
         the frame from there. NaN when no background pixel is usable."""
         with torch.no_grad():
             subset = ViewSubset(gmap, T_w2c.to(torch.float32), frame.intrinsics)
-            out = render(*subset.params, T_w2c.to(torch.float32), frame.intrinsics, self.render_settings)
-            depth_obs = torch.where(out.alpha > COVERED_ALPHA, frame.depth_m, torch.zeros_like(frame.depth_m))
-            color = apply_exposure(out.color, *exposure) if self.cfg.exposure else out.color
-            return float(component_losses(color, out.depth, frame.rgb, depth_obs, frame.sets, frame.lam)[0])
+            objective = pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
+                                  self.render_settings, self.cfg.exposure)
+            return float(objective.evaluate(torch.zeros(6, dtype=torch.float64), T_w2c.to(torch.float64), exposure)[0])
 
     def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame,
                exposure: tuple[float, float] = (0.0, 0.0)) -> tuple[PhaseResult, LossFlows]:
@@ -205,8 +205,23 @@ class Tracker:
         return res, flows
 
     def fine(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, included_ids: set[int],
-             exposure: tuple[float, float] = (0.0, 0.0)) -> PhaseResult:
-        """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``."""
+             exposure: tuple[float, float] = (0.0, 0.0), coarser: Sequence[TrackingFrame] = ()) -> PhaseResult:
+        """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``.
+
+        coarser: the same frame at lower resolutions, coarsest first (``tracking_pyramid``):
+        the phase runs on each in turn and ends on ``frame``, its learning rate carrying on
+        from level to level; iterations and time are the sums over the levels.
+        """
         weights = torch.tensor([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
-        return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters, tol=self.cfg.fine_tol,
-                              lr_decay=self.cfg.fine_lr_decay, exposure=exposure, lr_scale=self.cfg.fine_lr_scale)
+        T, expo, lr_scale = T_start, exposure, self.cfg.fine_lr_scale
+        iterations, time_ms = 0, 0.0
+        for level in (*coarser, frame):
+            res = self._optimise(gmap, T, level, weights, self.cfg.fine_max_iters, tol=self.cfg.fine_tol,
+                                 lr_decay=self.cfg.fine_lr_decay, exposure=expo, lr_scale=lr_scale)
+            iterations, time_ms = iterations + res.iterations, time_ms + res.time_ms
+            if res.nonfinite:
+                break
+            T, expo = res.T_w2c, res.exposure
+            lr_scale *= self.cfg.fine_lr_decay ** res.iterations
+        res.iterations, res.time_ms = iterations, time_ms
+        return res

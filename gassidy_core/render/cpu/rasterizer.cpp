@@ -282,6 +282,7 @@ struct Bins {
 };
 
 Bins bin_gaussians(const float* proj, int64_t N, const Camera& cam, int tiles_x, int tiles_y) {
+  PhaseTimer bt;
   const int n_tiles = tiles_x * tiles_y;
   std::vector<int32_t> order;
   order.reserve(N);
@@ -308,6 +309,7 @@ Bins bin_gaussians(const float* proj, int64_t N, const Camera& cam, int tiles_x,
       key.swap(key_tmp);
     }
   }
+  bt.lap("  sort");
   // Pass 1 (parallel): tiles per Gaussian. Pass 2 (parallel): the tile ids themselves.
   std::vector<int64_t> per_g(M + 1, 0);
 #pragma omp parallel for schedule(dynamic, 256) num_threads(num_threads())
@@ -324,6 +326,7 @@ Bins bin_gaussians(const float* proj, int64_t N, const Camera& cam, int tiles_x,
     int64_t pos = per_g[k];
     for_each_tile(proj + (int64_t)order[k] * P_STRIDE, cam, tiles_x, [&](int t) { tile_of[pos++] = t; });
   }
+  bt.lap("  tiles");
   // Counting sort by tile, stable, so each tile's list stays in depth order.
   Bins bins;
   bins.tile_offsets.assign(n_tiles + 1, 0);
@@ -333,6 +336,7 @@ Bins bin_gaussians(const float* proj, int64_t N, const Camera& cam, int tiles_x,
   bins.isect_gauss.resize(n_isect);
   for (int64_t k = 0; k < M; ++k)
     for (int64_t e = per_g[k]; e < per_g[k + 1]; ++e) bins.isect_gauss[cursor[tile_of[e]]++] = order[k];
+  bt.lap("  scatter");
   return bins;
 }
 
@@ -716,10 +720,19 @@ torch::Tensor segment_sums_forward(torch::Tensor rgb_r, torch::Tensor depth_r, t
                                    torch::Tensor slots, int64_t n_slots);
 std::vector<torch::Tensor> segment_sums_backward(torch::Tensor grad_sums, torch::Tensor rgb_r, torch::Tensor depth_r,
                                                  torch::Tensor rgb, torch::Tensor depth, torch::Tensor slots);
+torch::Tensor pose_terms_forward(torch::Tensor color, torch::Tensor depth_acc, torch::Tensor alpha, torch::Tensor rgb,
+                                 torch::Tensor depth, torch::Tensor slots, int64_t n_slots, double gain, double bias,
+                                 double alpha_min, double covered);
+std::vector<torch::Tensor> pose_terms_backward(torch::Tensor grad_sums, torch::Tensor color, torch::Tensor depth_acc,
+                                               torch::Tensor alpha, torch::Tensor rgb, torch::Tensor depth,
+                                               torch::Tensor slots, double gain, double bias, double alpha_min,
+                                               double covered);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "Gassidy CPU rasterizer forward");
   m.def("backward", &backward, "Gassidy CPU rasterizer backward");
   m.def("segment_sums_forward", &segment_sums_forward, "per-pixel-set sums of the tracking loss terms");
   m.def("segment_sums_backward", &segment_sums_backward, "gradient of segment_sums_forward");
+  m.def("pose_terms_forward", &pose_terms_forward, "segment sums of the tracking loss from the raw render");
+  m.def("pose_terms_backward", &pose_terms_backward, "gradient of pose_terms_forward");
 }

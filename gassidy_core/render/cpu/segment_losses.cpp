@@ -101,3 +101,117 @@ std::vector<torch::Tensor> segment_sums_backward(torch::Tensor grad_sums, torch:
   }
   return {grad_rgb, grad_depth};
 }
+
+// ---------------------------------------------------------------------------------------
+// The same sums straight from the rasterizer's raw outputs, for the tracker's pose-only
+// iterations (gassidy_core/slam/tracking.py, _FusedPoseLoss): the expected depth
+// (depth_acc / alpha where alpha > alpha_min, else 0), the affine exposure
+// (gain * color + bias) and the covered-pixel rule of the depth term (observed depth
+// counts only where alpha > covered) are folded into the one pass, so an iteration runs
+// no PyTorch op and builds no autograd graph between the two kernels.
+// ---------------------------------------------------------------------------------------
+namespace {
+
+struct PosePixel {
+  float col[3];   // exposure-corrected rendered colour
+  float d_r;      // expected rendered depth
+  bool valid;     // the depth term counts here
+};
+
+inline PosePixel pose_pixel(const float* color, const float* depth_acc, const float* alpha, const float* dob,
+                            int64_t p, float gain, float bias, float alpha_min, float covered) {
+  PosePixel px;
+  for (int c = 0; c < 3; ++c) px.col[c] = gain * color[3 * p + c] + bias;
+  const float a = alpha[p];
+  px.d_r = a > alpha_min ? depth_acc[p] / a : 0.0f;
+  const float d = dob[p];
+  px.valid = a > covered && std::isfinite(d) && d > 0.f;
+  return px;
+}
+
+void check_pose_inputs(const torch::Tensor& color, const torch::Tensor& depth_acc, const torch::Tensor& alpha,
+                       const torch::Tensor& rgb, const torch::Tensor& depth, const torch::Tensor& slots) {
+  check_inputs(color, depth_acc, rgb, depth, slots);
+  TORCH_CHECK(alpha.dtype() == torch::kFloat32 && alpha.is_contiguous() && alpha.numel() == slots.numel(),
+              "pose_terms: alpha must be contiguous float32 shaped like the depth");
+}
+
+}  // namespace
+
+// Returns sums [n_slots, 4] float64, as segment_sums_forward of (gain * color + bias,
+// expected depth, rgb, observed depth where covered).
+torch::Tensor pose_terms_forward(torch::Tensor color, torch::Tensor depth_acc, torch::Tensor alpha, torch::Tensor rgb,
+                                 torch::Tensor depth, torch::Tensor slots, int64_t n_slots, double gain, double bias,
+                                 double alpha_min, double covered) {
+  check_pose_inputs(color, depth_acc, alpha, rgb, depth, slots);
+  const int64_t n = slots.numel();
+  const float* C = color.data_ptr<float>();
+  const float* DA = depth_acc.data_ptr<float>();
+  const float* A = alpha.data_ptr<float>();
+  const float* ro = rgb.data_ptr<float>();
+  const float* dob = depth.data_ptr<float>();
+  const int64_t* sl = slots.data_ptr<int64_t>();
+  std::vector<double> acc(static_cast<size_t>(n_slots) * 4, 0.0);
+  for (int64_t p = 0; p < n; ++p) {
+    const int64_t s = sl[p];
+    if (s < 0 || s >= n_slots) continue;
+    const PosePixel px = pose_pixel(C, DA, A, dob, p, (float)gain, (float)bias, (float)alpha_min, (float)covered);
+    const float* b = ro + 3 * p;
+    double* row = acc.data() + 4 * s;
+    row[0] += (std::fabs(px.col[0] - b[0]) + std::fabs(px.col[1] - b[1]) + std::fabs(px.col[2] - b[2])) / 3.0f;
+    if (px.valid) {
+      row[1] += std::fabs(px.d_r - dob[p]);
+      row[2] += 1.0;
+    }
+    row[3] += 1.0;
+  }
+  auto out = torch::empty({n_slots, 4}, torch::kFloat64);
+  std::copy(acc.begin(), acc.end(), out.data_ptr<double>());
+  return out;
+}
+
+// grad_sums [n_slots, 4] (columns 0 and 1). Returns (grad_color [.., 3], grad_depth_acc,
+// grad_alpha, grad_exposure [2] = d/d(log gain), d/d bias) for the rasterizer's backward.
+std::vector<torch::Tensor> pose_terms_backward(torch::Tensor grad_sums, torch::Tensor color, torch::Tensor depth_acc,
+                                               torch::Tensor alpha, torch::Tensor rgb, torch::Tensor depth,
+                                               torch::Tensor slots, double gain, double bias, double alpha_min,
+                                               double covered) {
+  check_pose_inputs(color, depth_acc, alpha, rgb, depth, slots);
+  const int64_t n = slots.numel();
+  const int64_t n_slots = grad_sums.size(0);
+  auto g = grad_sums.to(torch::kFloat64).contiguous();
+  const double* gs = g.data_ptr<double>();
+  auto grad_color = torch::zeros_like(color);
+  auto grad_depth = torch::zeros_like(depth_acc);
+  auto grad_alpha = torch::zeros_like(alpha);
+  float* gc = grad_color.data_ptr<float>();
+  float* gd = grad_depth.data_ptr<float>();
+  float* ga = grad_alpha.data_ptr<float>();
+  const float* C = color.data_ptr<float>();
+  const float* DA = depth_acc.data_ptr<float>();
+  const float* A = alpha.data_ptr<float>();
+  const float* ro = rgb.data_ptr<float>();
+  const float* dob = depth.data_ptr<float>();
+  const int64_t* sl = slots.data_ptr<int64_t>();
+  const float fgain = (float)gain;
+  double g_log_gain = 0.0, g_bias = 0.0;
+  for (int64_t p = 0; p < n; ++p) {
+    const int64_t s = sl[p];
+    if (s < 0 || s >= n_slots) continue;
+    const PosePixel px = pose_pixel(C, DA, A, dob, p, fgain, (float)bias, (float)alpha_min, (float)covered);
+    const float g_pho = static_cast<float>(gs[4 * s] / 3.0);
+    for (int c = 0; c < 3; ++c) {
+      const float g_col = g_pho * sgn(px.col[c] - ro[3 * p + c]);  // d/d(corrected colour)
+      gc[3 * p + c] = g_col * fgain;
+      g_log_gain += (double)g_col * fgain * C[3 * p + c];
+      g_bias += g_col;
+    }
+    if (px.valid && A[p] > alpha_min) {
+      const float g_d = static_cast<float>(gs[4 * s + 1]) * sgn(px.d_r - dob[p]);
+      gd[p] = g_d / A[p];
+      ga[p] = -g_d * px.d_r / A[p];
+    }
+  }
+  auto grad_exposure = torch::tensor({g_log_gain, g_bias}, torch::kFloat64);
+  return {grad_color, grad_depth, grad_alpha, grad_exposure};
+}

@@ -1,0 +1,95 @@
+"""The tracker's loss at one pose and its pose gradient: the fused CPU path against the
+autograd path (render + component_losses + autograd)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gassidy_core.data.synthetic import generate_sequence
+from gassidy_core.gaussians import GaussianMap
+from gassidy_core.geometry import se3_exp, se3_inverse, se3_pose_gradient
+from gassidy_core.render import RenderSettings
+from gassidy_core.render.cpu import available as cpu_available
+from gassidy_core.slam.pose_loss import AutogradPoseLoss, FusedPoseLoss, pose_loss
+from gassidy_core.slam.tracking import make_tracking_frame
+
+W, H = 96, 72
+
+
+@pytest.mark.parametrize("scale", [0.0, 0.05, 0.6])
+def test_se3_pose_gradient_matches_autograd_through_se3_exp(scale):
+    g = torch.Generator().manual_seed(3)
+    T_start = se3_exp(torch.randn(6, generator=g, dtype=torch.float64) * 0.5)
+    xi0 = torch.randn(6, generator=g, dtype=torch.float64) * scale
+    A = torch.randn(4, 4, generator=g, dtype=torch.float64)
+
+    def loss(M):  # a smooth, non-linear function of the whole matrix
+        return (A * M).sum() + (M[:3, :3] @ M[:3, 3]).pow(2).sum()
+
+    xi = xi0.clone().requires_grad_(True)
+    loss(se3_exp(xi) @ T_start).backward()
+    T = (se3_exp(xi0) @ T_start).requires_grad_(True)
+    loss(T).backward()
+    got = se3_pose_gradient(T.grad, T.detach(), xi0)
+    assert torch.allclose(got, xi.grad, rtol=1e-9, atol=1e-9), (got, xi.grad)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A map of the synthetic walking scene's first frame, viewed from its third frame:
+    objects, depth holes and pixels the map leaves uncovered."""
+    seq = generate_sequence("walking", n_frames=3, width=W, height=H, seed=2)
+    f0, f2 = seq.frames[0], seq.frames[2]
+    pts_T = se3_inverse(torch.as_tensor(f0.gt_pose_c2w))
+    from gassidy_core.geometry import backproject_depth
+
+    pts_cam, valid = backproject_depth(f0.depth_m, f0.intrinsics)
+    pick = torch.arange(0, pts_cam.shape[0], 3)
+    pick = pick[valid.reshape(-1)[pick]]
+    c2w = se3_inverse(pts_T).float()
+    pts = pts_cam[pick] @ c2w[:3, :3].T + c2w[:3, 3]
+    colors = torch.as_tensor(f0.rgb, dtype=torch.float32).reshape(-1, 3)[pick] / 255
+    gmap = GaussianMap.from_points(pts, colors, 0.02 * torch.ones(len(pick)), torch.zeros(len(pick), dtype=torch.int64), keyframe_id=0)
+    depth = f2.depth_m.copy()
+    depth[::7, ::5] = 0.0  # holes
+    ids = np.zeros((H, W), np.int64)
+    ids[10:40, 20:50] = 3
+    ids[50:70, 60:90] = 5
+    tf = make_tracking_frame(f2.rgb, depth, ids, [3, 5], f2.intrinsics, 0.9, 1.0)
+    T = se3_inverse(torch.as_tensor(f2.gt_pose_c2w)).double()
+    return gmap, tf, T
+
+
+@pytest.mark.skipif(not cpu_available(), reason="the compiled CPU rasterizer could not be built here")
+@pytest.mark.parametrize("exposure", [False, True])
+def test_fused_loss_and_gradient_match_the_autograd_path(scene, exposure):
+    gmap, tf, T = scene
+    xi = torch.tensor([0.01, -0.005, 0.008, 0.01, 0.004, -0.006], dtype=torch.float64)
+    params = (gmap.means, gmap.quats, gmap.log_scales, gmap.colors, gmap.opacity_logits)
+    expo = (0.08, -0.02)
+    weights = torch.tensor([1.0, 1.0, 0.0])
+    results = []
+    for cls in (FusedPoseLoss, AutogradPoseLoss):
+        obj = cls(params, tf.rgb, tf.depth_m, tf.sets, tf.lam, tf.intrinsics, RenderSettings(backend="cpu"), exposure)
+        losses = obj.evaluate(xi, T, expo)
+        results.append((losses, *obj.gradient(weights), obj.output))
+    (l_f, gx_f, ge_f, out_f), (l_a, gx_a, ge_a, out_a) = results
+    assert torch.isfinite(l_f).all() and float(l_f[0]) > 0
+    assert torch.allclose(l_f, l_a, rtol=1e-5, atol=1e-7), (l_f, l_a)
+    assert float(gx_a.norm()) > 0
+    assert torch.allclose(gx_f, gx_a, rtol=1e-3, atol=1e-5 * float(gx_a.norm())), (gx_f, gx_a)
+    assert torch.allclose(ge_f, ge_a.to(ge_f.dtype), rtol=1e-3, atol=1e-6), (ge_f, ge_a)
+    if not exposure:
+        assert not ge_f.any()
+    assert torch.equal(out_f.visible_counts, out_a.visible_counts)
+    assert torch.allclose(out_f.depth, out_a.depth) and torch.allclose(out_f.color, out_a.color)
+
+
+def test_pose_loss_picks_autograd_off_the_cpu_kernel(scene):
+    gmap, tf, _ = scene
+    params = (gmap.means, gmap.quats, gmap.log_scales, gmap.colors, gmap.opacity_logits)
+    args = (tf.rgb, tf.depth_m, tf.sets, tf.lam, tf.intrinsics)
+    assert isinstance(pose_loss(params, *args, RenderSettings(backend="reference"), True), AutogradPoseLoss)
+    if cpu_available():
+        assert isinstance(pose_loss(params, *args, RenderSettings(backend="cpu"), True), FusedPoseLoss)
