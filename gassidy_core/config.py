@@ -319,7 +319,9 @@ class TrackingConfig(_Section):
     resolution_scale: float = _field(
         0.5, "tracking renders at this fraction of the processing resolution", range=(0, 1), closed=_LEFT_OPEN
     )
-    pyramid_levels: int = _field(1, "coarse-to-fine image pyramid levels (1 = single level)", range=(1, None))
+    pyramid_levels: int = _field(
+        1, "tracking image pyramid levels, each half the size of the one above: the coarse phase (the loss flows) "
+        "runs on the coarsest, the fine phase on the finest (1 = both at resolution_scale)", range=(1, None))
     fine_solver: Literal["adam", "gauss_newton"] = _field(
         "adam", "fine phase: adam = Adam on L_B + the included objects' L_O (the paper's reading); "
         "gauss_newton = dense RGB-D Gauss-Newton against the map rendered at the coarse pose (the same pixels) "

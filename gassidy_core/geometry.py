@@ -289,31 +289,35 @@ def se3_pose_gradient(grad_T: Tensor, T: Tensor, xi: Tensor) -> Tensor:
     xi: Tensor      # [6] (rho, phi)
     returns: Tensor # [6], float64
 
-    Without autograd (the tracker asks for it every iteration). First the gradient of a
-    left update ``exp(eps) @ T`` at eps = 0: to first order that adds
+    Without autograd, in numpy (the tracker asks for it every iteration; on 3x3 and 6x6
+    matrices torch's per-op cost is most of the time). First the gradient of a left
+    update ``exp(eps) @ T`` at eps = 0: to first order that adds
     ``[[phi^ R, phi^ t + rho], [0, 0]]``, so dL/d rho is the translation column's gradient
     and dL/d phi the axial part of ``M = G_R R^T + g_t t^T``. Then
     ``exp(xi + d) = exp(J(xi) d) exp(xi)`` with the left Jacobian
     ``J = sum_n ad(xi)^n / (n + 1)!`` (ad = [[phi^, rho^], [0, phi^]]) gives
     dL/d xi = J^T (dL/d eps).
     """
-    T = T.to(torch.float64)
-    G = grad_T[:3].to(torch.float64)
-    R, t = T[:3, :3], T[:3, 3]
-    M = G[:, :3] @ R.T + torch.outer(G[:, 3], t)
-    g_eps = torch.cat([G[:, 3], torch.stack([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])])
-    xi = xi.detach().to(torch.float64)
-    ad = torch.zeros(6, 6, dtype=torch.float64)
-    ad[:3, :3] = ad[3:, 3:] = hat(xi[3:])
-    ad[:3, 3:] = hat(xi[:3])
+    G = np.asarray(grad_T.detach(), dtype=np.float64)[:3]
+    Tn = np.asarray(T.detach(), dtype=np.float64)
+    M = G[:, :3] @ Tn[:3, :3].T + np.outer(G[:, 3], Tn[:3, 3])
+    g_eps = np.concatenate([G[:, 3], [M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]]])
+    x = np.asarray(xi.detach(), dtype=np.float64)
+
+    def skew(v):
+        return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+    ad = np.zeros((6, 6))
+    ad[:3, :3] = ad[3:, 3:] = skew(x[3:])
+    ad[:3, 3:] = skew(x[:3])
     # The series converges like |xi|^n / (n + 1)!; tracking's |xi| stays well below 1.
-    J, term = torch.eye(6, dtype=torch.float64), torch.eye(6, dtype=torch.float64)
+    J, term = np.eye(6), np.eye(6)
     for n in range(1, 20):
         term = term @ ad / (n + 1)
-        J = J + term
-        if float(term.abs().max()) < 1e-17:
+        J += term
+        if np.abs(term).max() < 1e-17:
             break
-    return J.T @ g_eps
+    return torch.from_numpy(J.T @ g_eps)
 
 
 def _compose(R: Tensor, t: Tensor) -> Tensor:

@@ -191,6 +191,22 @@ def test_tracking_gives_the_same_result_on_any_thread_count(walking):
     assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
 
 
+def test_mapping_gives_the_same_result_on_any_thread_count(walking):
+    """The mapping thread's team grows while the tracker waits for it, so mapping's result
+    must not depend on the team either (its map gradients are per Gaussian, reduced in a
+    fixed order; the loss's sums feed only the reported loss value)."""
+    runs = []
+    for n in (1, 2):
+        cfg = load_config("synthetic", FAST + ["keyframes.max_gap=3", "mapping.threaded=false", f"slam.threads={n}"])
+        system = SlamSystem(cfg, walking[0].intrinsics)
+        for f in walking[:10]:
+            system.process(f, f.extras["instances"])
+        system.finish()
+        assert system.n_keyframes >= 3
+        runs.append(_state(system))
+    assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
+
+
 def test_image_scores_wait_for_their_keyframes_map(tmp_path, monkeypatch):
     """With threaded mapping a due frame is scored once the map holds every keyframe up to
     it (not on the tracker's older copy), and the last due frames are scored at the end."""

@@ -93,3 +93,21 @@ def test_pose_loss_picks_autograd_off_the_cpu_kernel(scene):
     assert isinstance(pose_loss(params, *args, RenderSettings(backend="reference"), True), AutogradPoseLoss)
     if cpu_available():
         assert isinstance(pose_loss(params, *args, RenderSettings(backend="cpu"), True), FusedPoseLoss)
+
+
+def test_numpy_set_combination_matches_autograd_of_combine_set_sums():
+    from gassidy_core.slam.losses import combine_set_sums, combine_set_sums_and_gradient
+
+    # background, an object with depth, one without valid depth, an empty set
+    sums = torch.tensor([[30.0, 12.0, 200.0, 250.0], [4.0, 3.0, 10.0, 40.0], [2.0, 0.0, 0.0, 9.0],
+                         [0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    weights = torch.tensor([1.0, 1.0, 0.5, 1.0], dtype=torch.float64)
+    s = sums.clone().requires_grad_(True)
+    ref = combine_set_sums(s, 0.88)
+    (torch.nan_to_num(ref, nan=0.0) * weights).sum().backward()
+    losses, grad = combine_set_sums_and_gradient(sums.numpy(), 0.88, weights.numpy())
+    assert np.isnan(losses[3]) and torch.isnan(ref[3])
+    assert np.allclose(losses[:3], ref.detach().numpy()[:3], rtol=1e-12)
+    # The counts (columns 2, 3) are not differentiable quantities: only the error sums carry gradient.
+    assert np.allclose(grad[:, :2], s.grad.numpy()[:, :2], rtol=1e-12, atol=0)
+    assert not grad[:, 2:].any() and grad[0, 0] > 0

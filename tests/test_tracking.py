@@ -127,3 +127,42 @@ def test_frame_without_valid_depth_tracks_on_colour_and_says_so():
     assert "no_valid_depth" in ev.flags and ev.lambda_a == 1.0
     assert np.isfinite(ev.pose_c2w).all()
 
+
+
+def test_tracking_pyramid_halves_each_level_and_keeps_the_ids():
+    from gassidy_core.slam.tracking import tracking_pyramid
+
+    f = generate_sequence("walking", n_frames=1, width=160, height=120, seed=0).frames[0]
+    ids = np.zeros((120, 160), np.int64)
+    ids[40:80, 60:100] = 7
+    levels = tracking_pyramid(f.rgb, f.depth_m, ids, [7], f.intrinsics, 0.9, 0.5, 3)
+    assert [(lv.intrinsics.width, lv.intrinsics.height) for lv in levels] == [(80, 60), (40, 30), (20, 15)]
+    for lv in levels:
+        assert lv.object_ids == [7] and set(lv.id_image.unique().tolist()) == {0, 7}
+        assert lv.intrinsics.fx == pytest.approx(f.intrinsics.fx * lv.intrinsics.width / 160)
+
+
+def test_coarse_phase_runs_on_the_coarsest_level_and_fine_on_the_finest(monkeypatch):
+    seq = generate_sequence("walking", n_frames=3, width=80, height=60, seed=0)
+    cfg = load_config("synthetic", ["tracking.coarse_iters=3", "tracking.fine_max_iters=3", "mapping.init_iters=5",
+                                    "mapping.iters=3", "tracking.resolution_scale=1.0", "tracking.pyramid_levels=2",
+                                    "mapping.threaded=false"])
+    sizes = {"coarse": [], "fine": []}
+    real_coarse, real_fine = Tracker.coarse, Tracker.fine
+
+    def coarse(self, gmap, T, tf, *a, **k):
+        sizes["coarse"].append(tf.intrinsics.width)
+        return real_coarse(self, gmap, T, tf, *a, **k)
+
+    def fine(self, gmap, T, tf, *a, **k):
+        sizes["fine"].append(tf.intrinsics.width)
+        return real_fine(self, gmap, T, tf, *a, **k)
+
+    monkeypatch.setattr(Tracker, "coarse", coarse)
+    monkeypatch.setattr(Tracker, "fine", fine)
+    system = SlamSystem(cfg, seq.frames[0].intrinsics)
+    for f in seq.frames:
+        ev = system.process(f, f.extras["instances"])
+        assert np.isfinite(ev.pose_c2w).all()
+    system.finish()
+    assert sizes == {"coarse": [40, 40], "fine": [80, 80]}

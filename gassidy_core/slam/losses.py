@@ -38,6 +38,7 @@ __all__ = [
     "pixel_sets",
     "component_losses",
     "combine_set_sums",
+    "combine_set_sums_and_gradient",
     "masked_loss",
     "isotropic_scale_regulariser",
     "apply_exposure",
@@ -127,6 +128,26 @@ def combine_set_sums(sums: Tensor, lam: float) -> Tensor:
     lam_set = torch.where(n_valid > 0, torch.full_like(l_pho, lam), torch.ones_like(l_pho))
     loss = lam_set * l_pho + (1 - lam_set) * l_geo
     return torch.where(n_pix > 0, loss, torch.full_like(loss, float("nan")))
+
+
+def combine_set_sums_and_gradient(sums: np.ndarray, lam: float, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`combine_set_sums` in numpy, with the gradient of ``sum_k weights[k] * L_k``
+    (NaN losses counted as 0) with respect to the sums: the tracker's hot loop, where
+    torch's per-op cost on a [K, 4] array is most of the time (tested against autograd).
+
+    sums: np.ndarray     # [K, 4] float64 (sum colour error, sum depth error, n valid, n pixels)
+    weights: np.ndarray  # [K]
+    returns: (losses [K] with NaN where a set is empty, d/d sums [K, 4])
+    """
+    s_pho, s_geo, n_valid, n_pix = sums.T
+    lam_set = np.where(n_valid > 0, lam, 1.0)
+    inv_pix, inv_valid = 1.0 / np.maximum(n_pix, 1.0), 1.0 / np.maximum(n_valid, 1.0)
+    losses = np.where(n_pix > 0, lam_set * s_pho * inv_pix + (1.0 - lam_set) * s_geo * inv_valid, np.nan)
+    grad = np.zeros_like(sums)
+    w = np.where(n_pix > 0, weights, 0.0)
+    grad[:, 0] = w * lam_set * inv_pix
+    grad[:, 1] = w * (1.0 - lam_set) * inv_valid
+    return losses, grad
 
 
 @dataclass(frozen=True)

@@ -70,14 +70,20 @@ def apply_prune_edits(gmap: GaussianMap, edits: list[Tensor]) -> int:
 class MapWorker:
     """Runs the mapper's jobs, inline or on its own thread.
 
-    ``team_threads``: the OpenMP team of the mapping thread (threaded only).
+    ``team_threads``: the OpenMP team of the mapping thread (threaded only);
+    ``waiting_threads``: its team while the tracker waits for the job (the tracker's cores
+    are idle then; 0 = ``team_threads``). The mapper picks the team up between its
+    iterations; mapping's result does not depend on it (tested).
     """
 
-    def __init__(self, mapper: Mapper, gmap: GaussianMap, threaded: bool, team_threads: int = 1):
+    def __init__(self, mapper: Mapper, gmap: GaussianMap, threaded: bool, team_threads: int = 1,
+                 waiting_threads: int = 0):
         self.mapper = mapper
         self.master = gmap
         self.threaded = bool(threaded)
         self.team_threads = int(team_threads)
+        self.waiting_threads = int(waiting_threads) or self.team_threads
+        self._tracker_waiting = False
         self.n_submitted = 0
         self._edits: list[tuple[int, Tensor]] = []  # (jobs submitted when issued, uids)
         self._cond = threading.Condition()
@@ -143,8 +149,10 @@ class MapWorker:
         if not self.threaded:
             return None
         with self._cond:
+            self._tracker_waiting = wait
             while wait and self._done is None and self._pending is not None and self._error is None:
                 self._cond.wait()
+            self._tracker_waiting = False
             result, self._done = self._done, None
             if result is not None:
                 self._edits = [(issued, uids) for issued, uids in self._edits if issued > result.job]
@@ -170,8 +178,13 @@ class MapWorker:
 
     # ---------------------------------------------------------------- mapping thread
 
+    def _team(self) -> int:
+        """The mapping thread's team now (read by the mapper between iterations)."""
+        return self.waiting_threads if self._tracker_waiting else self.team_threads
+
     def _work(self) -> None:
         set_thread_team(self.team_threads)
+        self.mapper.team = self._team
         while True:
             with self._cond:
                 while self._pending is None and not self._closed:

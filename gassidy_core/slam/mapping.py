@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -37,6 +38,7 @@ from gassidy_core.geometry import backproject_depth, se3_inverse
 from gassidy_core.render import RenderSettings, render, render_map
 from gassidy_core.render.culling import ViewSubset, in_view
 from gassidy_core.slam.losses import apply_exposure, isotropic_scale_regulariser, masked_loss
+from gassidy_core.slam.threads import set_thread_team
 
 # The paper's seeding factors (32 / 128 on TUM) are for 640x480 frames; at another
 # processing resolution the same number of Gaussians is seeded (see seed_gaussians).
@@ -89,6 +91,9 @@ class Mapper:
         self.render_settings = render_settings
         self.seed = seed
         self.window: list[Keyframe] = []
+        # Called between optimisation iterations for the OpenMP team to use (the mapping
+        # thread's team grows while the tracker waits for it); None = keep the caller's.
+        self.team: Callable[[], int] | None = None
 
     # ------------------------------------------------------------------ seeding
 
@@ -197,6 +202,8 @@ class Mapper:
         newest = keyframes[-1]
         loss_value = float("nan")
         for it in range(iters):
+            if self.team is not None:
+                set_thread_team(self.team())
             # Alternate the newest keyframe with a random one of the window: the new
             # region gets most updates, older views keep it consistent.
             kf = newest if (it % 2 == 0 or len(keyframes) == 1) else keyframes[

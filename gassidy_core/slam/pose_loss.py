@@ -17,6 +17,7 @@ depth term: their rendered depth is not a measurement of the pose.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -24,7 +25,7 @@ from gassidy_core.camera import Intrinsics
 from gassidy_core.geometry import se3_exp, se3_pose_gradient
 from gassidy_core.render import (DEPTH_ALPHA_MIN, RenderOutput, RenderSettings, expected_depth, render,
                                  resolve_backend)
-from gassidy_core.slam.losses import PixelSets, combine_set_sums, apply_exposure, component_losses
+from gassidy_core.slam.losses import PixelSets, apply_exposure, combine_set_sums_and_gradient, component_losses
 
 COVERED_ALPHA = 0.5
 
@@ -93,15 +94,12 @@ class FusedPoseLoss:
         gain, bias = self._gain_bias(expo)
         sums = self.ext.pose_terms_forward(view.color, view.depth_acc, view.alpha, self.rgb, self.depth_m,
                                            self.slots, self.n_sets, gain, bias, DEPTH_ALPHA_MIN, COVERED_ALPHA)
-        sums.requires_grad_(True)
-        comp = combine_set_sums(sums, self.lam)
-        self._state = (xi, T, view, sums, comp, gain, bias)
-        return comp.detach()
+        self._state = (xi, T, view, sums.numpy(), gain, bias)
+        return torch.from_numpy(combine_set_sums_and_gradient(self._state[3], self.lam, np.zeros(self.n_sets))[0])
 
     def gradient(self, weights: Tensor) -> tuple[Tensor, Tensor]:
-        xi, T, view, sums, comp, gain, bias = self._state
-        loss = (torch.nan_to_num(comp, nan=0.0) * weights.to(comp.dtype)).sum()
-        (g_sums,) = torch.autograd.grad(loss, [sums])
+        xi, T, view, sums, gain, bias = self._state
+        g_sums = torch.from_numpy(combine_set_sums_and_gradient(sums, self.lam, weights.double().numpy())[1])
         g_color, g_depth, g_alpha, g_ab = self.ext.pose_terms_backward(
             g_sums, view.color, view.depth_acc, view.alpha, self.rgb, self.depth_m, self.slots, gain, bias,
             DEPTH_ALPHA_MIN, COVERED_ALPHA)

@@ -45,7 +45,7 @@ from gassidy_core.slam.odometry import Reference, align_frame
 from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
 from gassidy_core.slam.map_worker import MappingResult, MapWorker
 from gassidy_core.slam.threads import ThreadBudget, set_thread_team, thread_team, usable_cores
-from gassidy_core.slam.tracking import PhaseResult, Tracker, make_tracking_frame, resize_ids
+from gassidy_core.slam.tracking import PhaseResult, Tracker, make_tracking_frame, resize_ids, tracking_pyramid
 
 log = logging.getLogger("gassidy.slam")
 
@@ -153,7 +153,8 @@ class SlamSystem:
         # Threaded, the worker maps on its own copy and self.gaussians is the tracker's.
         self.threads = ThreadBudget(cfg.slam.threads)
         self.map_worker = MapWorker(self.mapper, self.gaussians, cfg.mapping.threaded,
-                                    team_threads=self._mapper_team())
+                                    team_threads=self._mapper_team(),
+                                    waiting_threads=cfg.slam.threads or usable_cores())
         self.n_frames = 0                       # frames processed so far
         self._map_job_frame: int | None = None  # n_frames when the job being mapped was submitted
         self.mapping_wall_ms = 0.0              # the mapping thread's time on finished jobs
@@ -162,8 +163,6 @@ class SlamSystem:
         self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
         self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
         self._excluded_at_keyframe: dict[int, int] = {}  # per object: keyframe count when it was last excluded
-        if cfg.tracking.pyramid_levels > 1:
-            log.warning("tracking.pyramid_levels > 1 is not implemented yet; running without it")
 
     def apply_config(self, cfg: GassidyConfig) -> None:
         """Use ``cfg`` from the next frame on (theta, lambda range, iteration counts...)."""
@@ -176,9 +175,9 @@ class SlamSystem:
     # ------------------------------------------------------------------ threads and mapping
 
     def _mapper_team(self) -> int:
-        """OpenMP threads of mapping: fixed for a machine (``slam.threads``, else half the
-        cores on the mapping thread, all of them inline), because mapping's image sums
-        depend on the team size."""
+        """OpenMP threads of mapping: ``slam.threads``, else half the cores on the mapping
+        thread (all of them while the tracker waits for it) and all of them inline. Like
+        tracking's, mapping's result does not depend on the team size (tested)."""
         if self.cfg.slam.threads > 0:
             return self.cfg.slam.threads
         cores = usable_cores()
@@ -441,7 +440,13 @@ class SlamSystem:
             expo_init = self.exposure
             excluded_before = self.lifecycle.excluded_ids() if dynamic else set()
             ids_coarse = self._mask_unusable(id_image, excluded_before, T_init)
-            tf = make_tracking_frame(frame.rgb, depth, ids_coarse, present, self.intrinsics, lam, scale)
+            # The coarse phase runs on the pyramid's coarsest level, the fine phase on its finest
+            # (tracking.pyramid_levels; 1 = both at resolution_scale). Running the fine phase
+            # through the levels as well was measured slower on crowd (62 iterations in all
+            # against 33 at the finest alone) and is not done.
+            pyramid = tracking_pyramid(frame.rgb, depth, ids_coarse, present, self.intrinsics, lam, scale,
+                                       cfg.tracking.pyramid_levels)
+            tf = pyramid[-1]
             coarse, flows = self.tracker.coarse(self.gaussians, T_init, tf, expo_init)
             timing["coarse"] = coarse.time_ms
             t0 = time.perf_counter()
@@ -467,8 +472,9 @@ class SlamSystem:
                         if self.n_keyframes_mapped > self._excluded_at_keyframe.get(oid, 0)}
             timing["gmm"] = (time.perf_counter() - t0) * 1e3
             if excluded != excluded_before:  # newly excluded objects may leave ghosts too
-                tf = make_tracking_frame(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
-                                         present, self.intrinsics, lam, scale)
+                pyramid = tracking_pyramid(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
+                                           present, self.intrinsics, lam, scale, cfg.tracking.pyramid_levels)
+            tf = pyramid[0]
             T_fine = coarse.T_w2c
             if cfg.tracking.constant_velocity and not torch.equal(T_guess, T_init) and \
                     self.tracker.background_loss(self.gaussians, T_guess, tf, coarse.exposure) < \
@@ -536,7 +542,7 @@ class SlamSystem:
             self.n_keyframes += 1
             kf = Keyframe(self.n_keyframes - 1, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam,
                           set(excluded), self.exposure)
-            # Inline, mapping runs here on its own fixed team (its sums depend on the size).
+            # Inline, mapping runs here on the mapping team.
             with thread_team(self._mapper_team() if not self.map_worker.threaded else threads):
                 result = self.map_worker.submit(kf, set(excluded), cfg.mapping, cfg.loss)
             if result is None:   # threaded: mapped while the next frames are tracked

@@ -15,10 +15,10 @@ thread the cores left over: with one core left it runs one thread, which never w
 a descheduled partner. While mapping runs on its own thread (``mapping.threaded``) that
 thread takes half the cores and the tracker the rest.
 
-Tracking gives the same result with any team size, so this costs no reproducibility;
-mapping's team stays fixed per machine (its image sums depend on it). ``slam.threads`` > 0
-fixes both instead; on systems without ``/proc`` "auto" keeps every core the process may
-use.
+Tracking and mapping give the same result with any team size (tested), so this costs
+no reproducibility: the mapping thread's team also grows to every core while the tracker
+waits for it at a deterministic join. ``slam.threads`` > 0 fixes both instead; on systems
+without ``/proc`` "auto" keeps every core the process may use.
 """
 from __future__ import annotations
 

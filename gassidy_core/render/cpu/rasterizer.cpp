@@ -310,12 +310,20 @@ Bins bin_gaussians(const float* proj, int64_t N, const Camera& cam, int tiles_x,
     }
   }
   bt.lap("  sort");
-  // Pass 1 (parallel): tiles per Gaussian. Pass 2 (parallel): the tile ids themselves.
+  // Pass 1 (parallel): the tiles of each Gaussian, kept for the first TILES_KEPT of them
+  // (at tracking resolution nearly every Gaussian reaches fewer); pass 2 recomputes only
+  // for the Gaussians that reach more. Both in depth order.
+  constexpr int TILES_KEPT = 8;
   std::vector<int64_t> per_g(M + 1, 0);
+  std::vector<int32_t> kept((size_t)M * TILES_KEPT);
 #pragma omp parallel for schedule(dynamic, 256) num_threads(num_threads())
   for (int64_t k = 0; k < M; ++k) {
     int64_t cnt = 0;
-    for_each_tile(proj + (int64_t)order[k] * P_STRIDE, cam, tiles_x, [&](int) { ++cnt; });
+    int32_t* mine = kept.data() + (size_t)k * TILES_KEPT;
+    for_each_tile(proj + (int64_t)order[k] * P_STRIDE, cam, tiles_x, [&](int t) {
+      if (cnt < TILES_KEPT) mine[cnt] = t;
+      ++cnt;
+    });
     per_g[k + 1] = cnt;
   }
   for (int64_t k = 0; k < M; ++k) per_g[k + 1] += per_g[k];
@@ -324,7 +332,12 @@ Bins bin_gaussians(const float* proj, int64_t N, const Camera& cam, int tiles_x,
 #pragma omp parallel for schedule(dynamic, 256) num_threads(num_threads())
   for (int64_t k = 0; k < M; ++k) {
     int64_t pos = per_g[k];
-    for_each_tile(proj + (int64_t)order[k] * P_STRIDE, cam, tiles_x, [&](int t) { tile_of[pos++] = t; });
+    const int64_t cnt = per_g[k + 1] - pos;
+    if (cnt <= TILES_KEPT) {
+      std::copy_n(kept.data() + (size_t)k * TILES_KEPT, cnt, tile_of.data() + pos);
+    } else {
+      for_each_tile(proj + (int64_t)order[k] * P_STRIDE, cam, tiles_x, [&](int t) { tile_of[pos++] = t; });
+    }
   }
   bt.lap("  tiles");
   // Counting sort by tile, stable, so each tile's list stays in depth order.

@@ -37,6 +37,24 @@ void check_inputs(const torch::Tensor& rgb_r, const torch::Tensor& depth_r, cons
 
 inline float sgn(float x) { return static_cast<float>((x > 0.f) - (x < 0.f)); }
 
+// Adds one pixel's four terms to its set's row of the sums.
+inline void add_pixel(double* row, const float* rendered_rgb, const float* rgb, bool valid, float depth_r,
+                      float depth) {
+  row[0] += (std::fabs(rendered_rgb[0] - rgb[0]) + std::fabs(rendered_rgb[1] - rgb[1]) +
+             std::fabs(rendered_rgb[2] - rgb[2])) / 3.0f;
+  if (valid) {
+    row[1] += std::fabs(depth_r - depth);
+    row[2] += 1.0;
+  }
+  row[3] += 1.0;
+}
+
+torch::Tensor sums_tensor(const std::vector<double>& acc, int64_t n_slots) {
+  auto out = torch::empty({n_slots, 4}, torch::kFloat64);
+  std::copy(acc.begin(), acc.end(), out.data_ptr<double>());
+  return out;
+}
+
 }  // namespace
 
 // Returns sums [n_slots, 4] float64 (accumulated in double: 300k pixels of float32 errors
@@ -54,22 +72,10 @@ torch::Tensor segment_sums_forward(torch::Tensor rgb_r, torch::Tensor depth_r, t
   for (int64_t p = 0; p < n; ++p) {
     const int64_t s = sl[p];
     if (s < 0 || s >= n_slots) continue;
-    const float* a = rr + 3 * p;
-    const float* b = ro + 3 * p;
-    const double pho = (std::fabs(a[0] - b[0]) + std::fabs(a[1] - b[1]) + std::fabs(a[2] - b[2])) / 3.0f;
     const float d = dob[p];
-    const bool valid = std::isfinite(d) && d > 0.f;
-    double* row = acc.data() + 4 * s;
-    row[0] += pho;
-    if (valid) {
-      row[1] += std::fabs(dr[p] - d);
-      row[2] += 1.0;
-    }
-    row[3] += 1.0;
+    add_pixel(acc.data() + 4 * s, rr + 3 * p, ro + 3 * p, std::isfinite(d) && d > 0.f, dr[p], d);
   }
-  auto out = torch::empty({n_slots, 4}, torch::kFloat64);
-  std::copy(acc.begin(), acc.end(), out.data_ptr<double>());
-  return out;
+  return sums_tensor(acc, n_slots);
 }
 
 // grad_sums [n_slots, 4] (only columns 0 and 1 carry gradient). Returns (grad_rgb_r [.., 3],
@@ -156,18 +162,9 @@ torch::Tensor pose_terms_forward(torch::Tensor color, torch::Tensor depth_acc, t
     const int64_t s = sl[p];
     if (s < 0 || s >= n_slots) continue;
     const PosePixel px = pose_pixel(C, DA, A, dob, p, (float)gain, (float)bias, (float)alpha_min, (float)covered);
-    const float* b = ro + 3 * p;
-    double* row = acc.data() + 4 * s;
-    row[0] += (std::fabs(px.col[0] - b[0]) + std::fabs(px.col[1] - b[1]) + std::fabs(px.col[2] - b[2])) / 3.0f;
-    if (px.valid) {
-      row[1] += std::fabs(px.d_r - dob[p]);
-      row[2] += 1.0;
-    }
-    row[3] += 1.0;
+    add_pixel(acc.data() + 4 * s, px.col, ro + 3 * p, px.valid, px.d_r, dob[p]);
   }
-  auto out = torch::empty({n_slots, 4}, torch::kFloat64);
-  std::copy(acc.begin(), acc.end(), out.data_ptr<double>());
-  return out;
+  return sums_tensor(acc, n_slots);
 }
 
 // grad_sums [n_slots, 4] (columns 0 and 1). Returns (grad_color [.., 3], grad_depth_acc,
