@@ -201,6 +201,8 @@ class Mapper:
         ])
         newest = keyframes[-1]
         loss_value = float("nan")
+        wanted = None if only_ids is None else torch.tensor(sorted(only_ids))
+        fit_ids: dict[int, Tensor] = {}   # per keyframe: 1 on the pixels of only_ids (made once)
         for it in range(iters):
             if self.team is not None:
                 set_thread_team(self.team())
@@ -210,8 +212,10 @@ class Mapper:
                 int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
             out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
             color = apply_exposure(out.color, *kf.exposure)
-            if only_ids is not None:
-                ids, excl = torch.isin(kf.id_image, torch.tensor(sorted(only_ids))).to(torch.int64), {0}
+            if wanted is not None:
+                if kf.index not in fit_ids:
+                    fit_ids[kf.index] = torch.isin(kf.id_image, wanted).to(torch.int64)
+                ids, excl = fit_ids[kf.index], {0}
             else:
                 ids, excl = kf.id_image, excluded_now | kf.excluded_ids
             loss = masked_loss(color, out.depth, kf.rgb, kf.depth_m, kf.lam, ids, exclude_ids=excl)

@@ -471,10 +471,10 @@ class SlamSystem:
             moved_on = {oid for oid in dyn_now & excluded
                         if self.n_keyframes_mapped > self._excluded_at_keyframe.get(oid, 0)}
             timing["gmm"] = (time.perf_counter() - t0) * 1e3
-            if excluded != excluded_before:  # newly excluded objects may leave ghosts too
-                pyramid = tracking_pyramid(frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c),
-                                           present, self.intrinsics, lam, scale, cfg.tracking.pyramid_levels)
-            tf = pyramid[0]
+            # The fine phase's level; remade when newly excluded objects may leave ghosts too.
+            tf = pyramid[0] if excluded == excluded_before else make_tracking_frame(
+                frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c), present, self.intrinsics,
+                lam, scale)
             T_fine = coarse.T_w2c
             if cfg.tracking.constant_velocity and not torch.equal(T_guess, T_init) and \
                     self.tracker.background_loss(self.gaussians, T_guess, tf, coarse.exposure) < \
