@@ -16,11 +16,12 @@ loss:                    # lambda_a = lambda_lo + (lambda_up - lambda_lo) * inva
 tracking:
   coarse_iters: 40       # >= 2; coarse-phase iterations K (background loss; yields the loss flows)
   fine_max_iters: 100    # >= 0; iteration cap of the fine phase
-  fine_tol: 2.0e-4       # > 0; fine phase stops when the pose update norm falls below this
+  fine_tol: 4.0e-4       # > 0; fine phase stops when the pose update norm falls below this
   lr_rotation: 0.005     # > 0; Adam, per iteration (measured: recovers 3 cm / 2 deg, tests/test_tracking.py)
   lr_translation: 0.005  # > 0
   fine_lr_decay: 0.97    # (0, 1]; fine-phase learning rates shrink by this factor per iteration
   fine_lr_scale: 0.5     # > 0; fine-phase learning rates are the two above times this
+  fine_warm_start: true   # fine phase: Adam goes on from the coarse phase's moments (a fresh Adam's first step is the full rate on every coordinate)
   constant_velocity: true  # start from a constant-velocity prediction instead of the previous pose
                          # (a predicted step above 10 cm / 10 deg is a failure, not a velocity)
   exposure: true         # optimise a per-frame affine exposure correction (auto exposure), as MonoGS

@@ -296,10 +296,11 @@ class TrackingConfig(_Section):
         40, "coarse-phase iterations K (background loss only; loss flows need >= 2 samples)", range=(2, None)
     )
     fine_max_iters: int = _field(100, "iteration cap of the fine phase", range=(0, None))
-    # 2e-4 (a 0.2 mm / 0.01 deg step): on synthetic/walking at 320x240 the ATE of 1e-4 within
-    # 0.1 cm with the fine phase 543 -> 397 ms per frame (README "Running SLAM").
+    # 4e-4 (a 0.4 mm / 0.02 deg step) with the warm start below: crowd 3.47 cm against 3.57
+    # (2e-4, fresh Adam), fr1/rpy 5.01 against 9.26, 20 fine iterations against 29 (README
+    # "Speed on the real crowd slice"). 2e-4 was within 0.1 cm of 1e-4 on synthetic walking.
     fine_tol: float = _field(
-        2e-4, "the fine phase stops when the pose update norm falls below this", **_POSITIVE
+        4e-4, "the fine phase stops when the pose update norm falls below this", **_POSITIVE
     )
     lr_rotation: float = _field(0.005, "learning rate of the rotation part of the pose update", **_POSITIVE)
     lr_translation: float = _field(0.005, "learning rate of the translation part of the pose update", **_POSITIVE)
@@ -310,6 +311,10 @@ class TrackingConfig(_Section):
     fine_lr_scale: float = _field(
         0.5, "fine phase: the pose learning rates times this (it starts from the coarse pose, already close)",
         **_POSITIVE,
+    )
+    fine_warm_start: bool = _field(
+        True, "fine phase: Adam continues from the coarse phase's moment estimates instead of starting afresh "
+        "(a fresh Adam's first step is the full learning rate on every coordinate, away from the coarse pose)"
     )
     constant_velocity: bool = _field(
         True, "start from a constant-velocity prediction instead of the previous pose (a predicted step above "

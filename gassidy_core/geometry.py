@@ -281,13 +281,42 @@ def se3_exp(xi: Tensor) -> Tensor:
     return _compose(R, t)
 
 
-def se3_pose_gradient(grad_T: Tensor, T: Tensor, xi: Tensor) -> Tensor:
+def se3_exp_np(xi: np.ndarray) -> np.ndarray:
+    """:func:`se3_exp` of one tangent vector in numpy float64 (the tracker's per-iteration
+    pose, where torch's per-op cost on 3x3 matrices is most of the time).
+
+    xi: np.ndarray  # [6] (rho, phi)
+    returns: np.ndarray  # [4, 4] float64
+    """
+    x = np.asarray(xi, dtype=np.float64)
+    rho, phi = x[:3], x[3:]
+    theta2 = float(phi @ phi)
+    if theta2 < 1e-8:  # Taylor to the theta^2 term: the next ones are below 1e-17
+        a, b, c = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0, 1.0 / 6.0 - theta2 / 120.0
+    else:
+        theta = np.sqrt(theta2)
+        a = np.sin(theta) / theta
+        b = 0.5 * (np.sin(0.5 * theta) / (0.5 * theta)) ** 2
+        c = (theta - np.sin(theta)) / (theta2 * theta)
+    K = _skew_np(phi)
+    K2 = K @ K
+    T = np.eye(4)
+    T[:3, :3] += a * K + b * K2
+    T[:3, 3] = rho + b * (K @ rho) + c * (K2 @ rho)
+    return T
+
+
+def _skew_np(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def se3_pose_gradient(grad_T, T, xi) -> np.ndarray:
     """dL/d xi of ``L(se3_exp(xi) @ T_start)`` where ``T = se3_exp(xi) @ T_start``, from dL/dT.
 
-    grad_T: Tensor  # [4, 4] dL/dT (the bottom row is ignored)
-    T: Tensor       # [4, 4] the pose at xi
-    xi: Tensor      # [6] (rho, phi)
-    returns: Tensor # [6], float64
+    grad_T  # [4, 4] dL/dT (the bottom row is ignored); array or tensor
+    T       # [4, 4] the pose at xi
+    xi      # [6] (rho, phi)
+    returns: np.ndarray  # [6], float64
 
     Without autograd, in numpy (the tracker asks for it every iteration; on 3x3 and 6x6
     matrices torch's per-op cost is most of the time). First the gradient of a left
@@ -298,18 +327,14 @@ def se3_pose_gradient(grad_T: Tensor, T: Tensor, xi: Tensor) -> Tensor:
     ``J = sum_n ad(xi)^n / (n + 1)!`` (ad = [[phi^, rho^], [0, phi^]]) gives
     dL/d xi = J^T (dL/d eps).
     """
-    G = np.asarray(grad_T.detach(), dtype=np.float64)[:3]
-    Tn = np.asarray(T.detach(), dtype=np.float64)
+    G = _as_np(grad_T)[:3]
+    Tn = _as_np(T)
     M = G[:, :3] @ Tn[:3, :3].T + np.outer(G[:, 3], Tn[:3, 3])
     g_eps = np.concatenate([G[:, 3], [M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]]])
-    x = np.asarray(xi.detach(), dtype=np.float64)
-
-    def skew(v):
-        return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
+    x = _as_np(xi)
     ad = np.zeros((6, 6))
-    ad[:3, :3] = ad[3:, 3:] = skew(x[3:])
-    ad[:3, 3:] = skew(x[:3])
+    ad[:3, :3] = ad[3:, 3:] = _skew_np(x[3:])
+    ad[:3, 3:] = _skew_np(x[:3])
     # The series converges like |xi|^n / (n + 1)!; tracking's |xi| stays well below 1.
     J, term = np.eye(6), np.eye(6)
     for n in range(1, 20):
@@ -317,7 +342,12 @@ def se3_pose_gradient(grad_T: Tensor, T: Tensor, xi: Tensor) -> Tensor:
         J += term
         if np.abs(term).max() < 1e-17:
             break
-    return torch.from_numpy(J.T @ g_eps)
+    return J.T @ g_eps
+
+
+def _as_np(a) -> np.ndarray:
+    """float64 numpy view of an array or a (detached) tensor."""
+    return (a.detach().numpy() if isinstance(a, Tensor) else np.asarray(a)).astype(np.float64, copy=False)
 
 
 def _compose(R: Tensor, t: Tensor) -> Tensor:

@@ -32,7 +32,21 @@ def test_se3_pose_gradient_matches_autograd_through_se3_exp(scale):
     T = (se3_exp(xi0) @ T_start).requires_grad_(True)
     loss(T).backward()
     got = se3_pose_gradient(T.grad, T.detach(), xi0)
-    assert torch.allclose(got, xi.grad, rtol=1e-9, atol=1e-9), (got, xi.grad)
+    assert np.allclose(got, xi.grad.numpy(), rtol=1e-9, atol=1e-9), (got, xi.grad)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-5, 0.05, 0.6, 2.5])
+def test_numpy_se3_exp_matches_the_matrix_exponential_of_the_twist(scale):
+    from scipy.linalg import expm
+
+    from gassidy_core.geometry import se3_exp_np
+
+    xi = np.random.default_rng(4).normal(size=6) * scale
+    twist = np.zeros((4, 4))
+    twist[:3, :3] = [[0, -xi[5], xi[4]], [xi[5], 0, -xi[3]], [-xi[4], xi[3], 0]]
+    twist[:3, 3] = xi[:3]
+    assert np.allclose(se3_exp_np(xi), expm(twist), rtol=0, atol=1e-12)
+    assert np.allclose(se3_exp_np(xi), se3_exp(torch.from_numpy(xi)).numpy(), rtol=0, atol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -65,21 +79,21 @@ def scene():
 @pytest.mark.parametrize("exposure", [False, True])
 def test_fused_loss_and_gradient_match_the_autograd_path(scene, exposure):
     gmap, tf, T = scene
-    xi = torch.tensor([0.01, -0.005, 0.008, 0.01, 0.004, -0.006], dtype=torch.float64)
+    xi = np.array([0.01, -0.005, 0.008, 0.01, 0.004, -0.006])
     params = (gmap.means, gmap.quats, gmap.log_scales, gmap.colors, gmap.opacity_logits)
     expo = (0.08, -0.02)
-    weights = torch.tensor([1.0, 1.0, 0.0])
+    weights = np.array([1.0, 1.0, 0.0])
     results = []
     for cls in (FusedPoseLoss, AutogradPoseLoss):
         obj = cls(params, tf.rgb, tf.depth_m, tf.sets, tf.lam, tf.intrinsics, RenderSettings(backend="cpu"), exposure)
-        losses = obj.evaluate(xi, T, expo)
+        losses = obj.evaluate(xi, T.numpy(), expo)
         results.append((losses, *obj.gradient(weights), obj.output))
     (l_f, gx_f, ge_f, out_f), (l_a, gx_a, ge_a, out_a) = results
-    assert torch.isfinite(l_f).all() and float(l_f[0]) > 0
-    assert torch.allclose(l_f, l_a, rtol=1e-5, atol=1e-7), (l_f, l_a)
-    assert float(gx_a.norm()) > 0
-    assert torch.allclose(gx_f, gx_a, rtol=1e-3, atol=1e-5 * float(gx_a.norm())), (gx_f, gx_a)
-    assert torch.allclose(ge_f, ge_a.to(ge_f.dtype), rtol=1e-3, atol=1e-6), (ge_f, ge_a)
+    assert np.isfinite(l_f).all() and float(l_f[0]) > 0
+    assert np.allclose(l_f, l_a, rtol=1e-5, atol=1e-7), (l_f, l_a)
+    assert float(np.linalg.norm(gx_a)) > 0
+    assert np.allclose(gx_f, gx_a, rtol=1e-3, atol=1e-5 * float(np.linalg.norm(gx_a))), (gx_f, gx_a)
+    assert np.allclose(ge_f, ge_a, rtol=1e-3, atol=1e-6), (ge_f, ge_a)
     if not exposure:
         assert not ge_f.any()
     assert torch.equal(out_f.visible_counts, out_a.visible_counts)

@@ -194,6 +194,69 @@ def test_pose_only_gradient_matches_reference():
     assert ((grads["cpu"] - grads["reference"]).norm() / grads["reference"].norm()).item() < 1e-4
 
 
+@needs_cpu_kernel
+@pytest.mark.parametrize("name", ["anisotropic", "behind_and_beside_camera", "tiny_scales"])
+def test_pose_only_render_with_a_world_table_is_the_inline_render(name):
+    """Tracking shares one view-independent table over its renders of a map; the images
+    and counts are bit-for-bit those of the kernel computing it inline, the pose gradient
+    the same to float32 rounding, rejected (non-finite) Gaussians included."""
+    from gassidy_core.render.cpu_backend import PoseOnlyRender, world_table
+
+    params = [p.contiguous() for p in random_scene(300, seed=5, **SCENES[name])]
+    params[0][4, 2] = float("nan")
+    params[1][8] = 0.0
+    settings = RenderSettings(backend="cpu")
+    views = [PoseOnlyRender(tuple(params), pose(), INTR, settings, world=w)
+             for w in (None, world_table(tuple(params)))]
+    g = torch.Generator().manual_seed(1)
+    grads = (torch.randn(INTR.height, INTR.width, 3, generator=g), torch.randn(INTR.height, INTR.width, generator=g),
+             torch.randn(INTR.height, INTR.width, generator=g))
+    inline, shared = views
+    assert inline.n_rejected == shared.n_rejected == 2
+    assert int((inline.alpha > 0).sum()) > 50
+    for a, b in ((inline.color, shared.color), (inline.depth_acc, shared.depth_acc), (inline.alpha, shared.alpha),
+                 (inline.counts, shared.counts)):
+        assert torch.equal(a, b)
+    g_inline, g_shared = inline.viewmat_gradient(*grads), shared.viewmat_gradient(*grads)
+    # The same arithmetic; the compiler may fuse multiply-adds differently in the two
+    # loops, so the backward agrees to float32 rounding rather than to the bit.
+    assert float(g_inline.abs().sum()) > 0
+    torch.testing.assert_close(g_shared, g_inline, rtol=1e-5, atol=1e-5 * float(g_inline.abs().max()))
+
+
+@needs_cpu_kernel
+def test_kernel_calls_let_other_python_threads_run():
+    """The kernel releases the GIL: tracking and the mapping thread each call it, and while
+    one thread's kernel ran the other could not even start its own (the threads took
+    turns and threaded mapping was slower than sequential on two cores)."""
+    import threading
+    import time
+
+    from gassidy_core.render.cpu_backend import PoseOnlyRender
+
+    intr = Intrinsics(fx=500.0, fy=500.0, cx=319.5, cy=239.5, width=640, height=480)
+    params = tuple(p.contiguous() for p in random_scene(40000, seed=3, log_scale=-2.0, spread=(2.0, 1.5, 0.5)))
+    settings = RenderSettings(backend="cpu")
+    PoseOnlyRender(params, pose(), intr, settings)  # build / warm up
+    window: list[tuple[float, float]] = []
+
+    def render_in_thread():
+        for _ in range(3):
+            t0 = time.perf_counter()
+            PoseOnlyRender(params, pose(), intr, settings)
+            window.append((t0, time.perf_counter()))
+
+    worker = threading.Thread(target=render_in_thread)
+    ticks = []
+    worker.start()
+    while worker.is_alive():
+        ticks.append(time.perf_counter())
+    worker.join()
+    inside = [sum(t0 + 2e-3 < t < t1 - 2e-3 for t in ticks) for t0, t1 in window if t1 - t0 > 10e-3]
+    assert inside, f"no kernel call took over 10 ms: {window}"
+    assert max(inside) > 100, f"the main thread ran {inside} Python steps during the kernel calls"
+
+
 # ---------------------------------------------------------------------------------------
 # The reference against finite differences and closed forms
 # ---------------------------------------------------------------------------------------

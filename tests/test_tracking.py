@@ -41,7 +41,7 @@ def test_tracking_recovers_a_perturbed_pose(static_map, xi):
     T0 = se3_exp(torch.tensor(xi, dtype=torch.float64)) @ T_gt
     tracker = Tracker(cfg.tracking, RenderSettings())
     coarse, flows = tracker.coarse(gmap, T0, tf)
-    fine = tracker.fine(gmap, coarse.T_w2c, tf, set())
+    fine = tracker.fine(gmap, coarse.T_w2c, tf, set(), coarse=coarse)  # as SlamSystem: warm-started
     err = se3_log(fine.T_w2c @ se3_inverse(T_gt))
     assert float(err[:3].norm()) < 0.005, f"translation error {100 * float(err[:3].norm()):.3f} cm"
     assert np.degrees(float(err[3:].norm())) < 0.2
@@ -166,3 +166,47 @@ def test_coarse_phase_runs_on_the_coarsest_level_and_fine_on_the_finest(monkeypa
         assert np.isfinite(ev.pose_c2w).all()
     system.finish()
     assert sizes == {"coarse": [40, 40], "fine": [80, 80]}
+
+
+def test_numpy_adam_follows_torch_adam_with_a_rate_per_entry_and_decay():
+    from gassidy_core.slam.tracking import Adam
+
+    rng = np.random.default_rng(7)
+    lr = np.array([0.005, 0.005, 0.005, 0.002, 0.002, 0.002, 0.01, 0.0])
+    x0 = rng.normal(size=8)
+    ours, ref = Adam(lr), [torch.tensor(x0[i:i + 1]) for i in range(8)]
+    opt = torch.optim.Adam([{"params": [p], "lr": float(r)} for p, r in zip(ref, lr)])
+    x = x0.copy()
+    for _ in range(30):
+        g = rng.normal(size=8) * rng.choice([1e-4, 1.0, 30.0])
+        x = ours.step(x, g)
+        for p, gi in zip(ref, g):
+            p.grad = torch.tensor([gi])
+        opt.step()
+        ours.lr *= 0.97
+        for group in opt.param_groups:
+            group["lr"] *= 0.97
+    expected = np.array([float(p) for p in ref])
+    assert np.allclose(x, expected, rtol=0, atol=1e-12), (x - expected)
+    assert x[7] == x0[7] and not np.allclose(x[:7], x0[:7])
+
+
+def test_warm_started_fine_phase_does_not_kick_the_converged_coarse_pose(static_map):
+    """A fresh Adam's first step is the full learning rate on every coordinate, whatever
+    the gradient: from a coarse pose already at the optimum it kicks the pose away. Going
+    on from the coarse phase's moments (tracking.fine_warm_start) steps by what the
+    gradient history says."""
+    import dataclasses
+
+    cfg, gmap, tf, T_gt = static_map
+    tracker = Tracker(cfg.tracking, RenderSettings())
+    coarse, _ = tracker.coarse(gmap, T_gt, tf)
+    one_step = dataclasses.replace(cfg.tracking, fine_max_iters=1)
+    moves = {}
+    for warm in (False, True):
+        fine = Tracker(dataclasses.replace(one_step, fine_warm_start=warm), RenderSettings()).fine(
+            gmap, coarse.T_w2c, tf, set(), coarse=coarse)
+        moves[warm] = float(se3_log(fine.T_w2c @ se3_inverse(coarse.T_w2c)).norm())
+    full_rate = cfg.tracking.fine_lr_scale * min(cfg.tracking.lr_translation, cfg.tracking.lr_rotation)
+    assert moves[False] > 0.9 * full_rate * 6 ** 0.5, moves
+    assert moves[True] < 0.5 * moves[False], moves

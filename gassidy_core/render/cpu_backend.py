@@ -9,12 +9,15 @@ from gassidy_core.render.cpu import load_extension
 from gassidy_core.render.model import RawRender, RenderSettings, clamp_limits
 
 
+NO_WORLD_TABLE = torch.empty(0)  # the kernel computes the view-independent part itself
+
+
 class _RasterizeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, log_scales, colors, opacity_logits, viewmat, cam_args):
         ext = load_extension()
         (color, depth_acc, alpha, counts, proj, tile_offsets, isect_gauss, final_T, last, rejected) = ext.forward(
-            means, quats, log_scales, colors, opacity_logits, viewmat, *cam_args
+            means, quats, log_scales, colors, opacity_logits, viewmat, *cam_args, NO_WORLD_TABLE
         )
         ctx.cam_args = cam_args
         ctx.save_for_backward(means, quats, log_scales, viewmat, proj, tile_offsets, isect_gauss, final_T, last)
@@ -37,7 +40,7 @@ class _RasterizeCPU(torch.autograd.Function):
         g_means, g_quats, g_logs, g_colors, g_opac, g_view = load_extension().backward(
             means, quats, log_scales, viewmat, proj, tile_offsets, isect_gauss, final_T, last,
             dense(grad_color, (H, W, 3)), dense(grad_depth, (H, W)), dense(grad_alpha, (H, W)),
-            *ctx.cam_args, need_map, need_view,
+            *ctx.cam_args, need_map, need_view, NO_WORLD_TABLE,
         )
         return (
             g_means if need[0] else None,
@@ -66,15 +69,19 @@ class PoseOnlyRender:
     through autograd each iteration also paid for a graph of a few dozen small ops.
 
     params: the five map tensors, float32 contiguous and detached (a ViewSubset's)
+    cam_args, world: ``camera_args(intrinsics, settings)`` and :func:`world_table` of
+        ``params``, which a caller rendering many poses of one map makes once
     """
 
-    def __init__(self, params: tuple[Tensor, ...], viewmat: Tensor, intrinsics: Intrinsics, settings: RenderSettings):
+    def __init__(self, params: tuple[Tensor, ...], viewmat: Tensor, intrinsics: Intrinsics, settings: RenderSettings,
+                 cam_args: tuple | None = None, world: Tensor | None = None):
         self.ext = load_extension()
         self.params = params
         self.viewmat = viewmat.detach().float().contiguous()
-        self.cam_args = camera_args(intrinsics, settings)
+        self.cam_args = camera_args(intrinsics, settings) if cam_args is None else cam_args
+        self.world = NO_WORLD_TABLE if world is None else world
         (self.color, self.depth_acc, self.alpha, self.counts, self._proj, self._tile_offsets, self._isect_gauss,
-         self._final_T, self._last, rejected) = self.ext.forward(*params, self.viewmat, *self.cam_args)
+         self._final_T, self._last, rejected) = self.ext.forward(*params, self.viewmat, *self.cam_args, self.world)
         self.n_rejected = int(rejected[0])
 
     def viewmat_gradient(self, grad_color: Tensor, grad_depth_acc: Tensor, grad_alpha: Tensor) -> Tensor:
@@ -82,8 +89,14 @@ class PoseOnlyRender:
         means, quats, log_scales = self.params[:3]
         grads = self.ext.backward(means, quats, log_scales, self.viewmat, self._proj, self._tile_offsets,
                                   self._isect_gauss, self._final_T, self._last, grad_color, grad_depth_acc,
-                                  grad_alpha, *self.cam_args, False, True)
+                                  grad_alpha, *self.cam_args, False, True, self.world)
         return grads[5]
+
+
+def world_table(params: tuple[Tensor, ...]) -> Tensor:
+    """[N, 8] float32: each Gaussian's view-independent projection data (world covariance,
+    opacity, usable flag) for :class:`PoseOnlyRender`; params as there."""
+    return load_extension().world_table(*params)
 
 
 def rasterize_cpu(

@@ -485,7 +485,7 @@ class SlamSystem:
                 if not fine.converged:
                     flags.append("gauss_newton_rejected")
             else:
-                fine = self.tracker.fine(self.gaussians, T_fine, tf, set(present) - excluded, coarse.exposure)
+                fine = self.tracker.fine(self.gaussians, T_fine, tf, set(present) - excluded, coarse.exposure, coarse)
             timing["fine"] = fine.time_ms
             T = fine.T_w2c
             T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))

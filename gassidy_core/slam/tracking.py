@@ -27,13 +27,44 @@ from gassidy_core.camera import Intrinsics
 from gassidy_core.config import TrackingConfig
 from gassidy_core.data.resize import downscale_depth
 from gassidy_core.gaussians import GaussianMap
-from gassidy_core.geometry import se3_exp
+from gassidy_core.geometry import se3_exp_np
 from gassidy_core.render import RenderOutput, RenderSettings
 from gassidy_core.render.culling import ViewSubset
 from gassidy_core.slam.dynamics import LossFlows
 from gassidy_core.slam.losses import PixelSets, pixel_sets
 from gassidy_core.slam.pose_loss import pose_loss
 EXPOSURE_LR = 0.01  # Adam rate of the exposure (a, b), as MonoGS's tracking
+
+
+class Adam:
+    """torch.optim.Adam's update (betas 0.9 / 0.999, eps 1e-8, no weight decay) on one
+    float64 vector with a learning rate per entry, in numpy: the tracker steps an
+    8-vector tens of times per frame, where torch's per-call cost was most of the step
+    (tested against torch.optim.Adam)."""
+
+    BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
+
+    def __init__(self, lr: np.ndarray):
+        self.lr = np.array(lr, dtype=np.float64)  # [n] the rate of each entry; 0 freezes it
+        self.m = np.zeros_like(self.lr)
+        self.v = np.zeros_like(self.lr)
+        self.t = 0
+
+    def continued(self, lr: np.ndarray) -> "Adam":
+        """A copy that goes on from these moment estimates with other learning rates."""
+        new = Adam(lr)
+        new.m, new.v, new.t = self.m.copy(), self.v.copy(), self.t
+        return new
+
+    def step(self, x: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """x after one step along ``grad`` (both [n])."""
+        self.t += 1
+        self.m = self.BETA1 * self.m + (1.0 - self.BETA1) * grad
+        self.v = self.BETA2 * self.v + (1.0 - self.BETA2) * grad * grad
+        bias1 = 1.0 - self.BETA1 ** self.t
+        bias2 = 1.0 - self.BETA2 ** self.t
+        denom = np.sqrt(self.v) / np.sqrt(bias2) + self.EPS
+        return x - (self.lr / bias1) * self.m / denom
 
 
 @dataclass
@@ -102,6 +133,7 @@ class PhaseResult:
     last_render: RenderOutput | None = field(default=None, repr=False)
     time_ms: float = 0.0
     exposure: tuple[float, float] = (0.0, 0.0)  # (log gain a, bias b) after the phase
+    optimizer: "Adam | None" = field(default=None, repr=False)  # its state after the phase
 
 
 class Tracker:
@@ -111,74 +143,67 @@ class Tracker:
 
     def _optimise(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, weights: Tensor,
                   max_iters: int, tol: float | None, lr_decay: float = 1.0,
-                  exposure: tuple[float, float] = (0.0, 0.0), lr_scale: float = 1.0) -> PhaseResult:
+                  exposure: tuple[float, float] = (0.0, 0.0), lr_scale: float = 1.0,
+                  warm: Adam | None = None) -> PhaseResult:
         """Minimise ``sum_c weights[c] * L_c`` over the pose; record every L_c per iteration.
 
         weights: Tensor  # [1 + M] 1 for the components that drive the pose, 0 otherwise
         exposure         # (a, b) to start from; optimised with the pose when tracking.exposure
+        warm             # an earlier phase's optimizer whose moment estimates this one goes on from
         """
         t0 = time.perf_counter()
         T_start = T_start.to(torch.float64)
-        # Translation and rotation as two tensors so each gets its own Adam learning rate.
-        rho = torch.zeros(3, dtype=torch.float64)
-        phi = torch.zeros(3, dtype=torch.float64)
-        groups = [
-            {"params": [rho], "lr": self.cfg.lr_translation * lr_scale},
-            {"params": [phi], "lr": self.cfg.lr_rotation * lr_scale},
-        ]
-        expo = torch.tensor(exposure, dtype=torch.float32)
-        if self.cfg.exposure:
-            groups.append({"params": [expo], "lr": EXPOSURE_LR})
-        optim = torch.optim.Adam(groups)
+        T_start_np = T_start.numpy()
+        # xi = (rho, phi) and the exposure (a, b) in one vector, each with its own Adam rate.
+        lr = np.array([self.cfg.lr_translation] * 3 + [self.cfg.lr_rotation] * 3, dtype=np.float64) * lr_scale
+        lr = np.concatenate([lr, [EXPOSURE_LR if self.cfg.exposure else 0.0] * 2])
+        state = np.concatenate([np.zeros(6), np.asarray(exposure, dtype=np.float64)])
+        optim = Adam(lr) if warm is None else warm.continued(lr)
         history: list[np.ndarray] = []
-        good_xi = torch.zeros(6, dtype=torch.float64)  # last pose whose loss was finite
-        good_expo = expo.clone()
+        good = state.copy()  # last pose (and exposure) whose loss was finite
         converged = nonfinite = False
         # The Gaussians that can reach the view from around the start pose, once per phase.
         subset = ViewSubset(gmap, T_start.to(torch.float32), frame.intrinsics)
         objective = pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
                               self.render_settings, self.cfg.exposure)
-        used = weights > 0
+        weights_np = weights.double().numpy()
+        used = weights_np > 0
 
         it = 0
         for it in range(1, max_iters + 1):
-            xi = torch.cat([rho, phi])
-            comp = objective.evaluate(xi, T_start, (float(expo[0]), float(expo[1])))
-            history.append(comp.numpy().copy())
+            comp = objective.evaluate(state[:6], T_start_np, (float(state[6]), float(state[7])))
+            history.append(comp)
             driving = comp[used]
             # NaN = an empty pixel set (no evidence, contributes nothing); inf = broken.
-            if torch.isinf(driving).any():
+            if np.isinf(driving).any():
                 nonfinite = True  # keep the last pose that gave a finite loss
                 break
-            if torch.isnan(driving).all():
+            if np.isnan(driving).all():
                 break  # no pixel of the driving components: nothing to optimise on
-            good_xi, good_expo = xi, expo.clone()
-            g_xi, g_expo = objective.gradient(weights)
-            if not (bool(torch.isfinite(g_xi).all()) and bool(torch.isfinite(g_expo).all())):
+            good = state.copy()
+            g_xi, g_expo = objective.gradient(weights_np)
+            grad = np.concatenate([g_xi, g_expo])
+            if not np.isfinite(grad).all():
                 nonfinite = True
                 break
-            rho.grad, phi.grad, expo.grad = g_xi[:3].clone(), g_xi[3:].clone(), g_expo.to(expo.dtype)
-            optim.step()
+            state = optim.step(state, grad)
             if lr_decay != 1.0:
                 # Adam's steps stay near the learning rate however close the optimum is;
                 # shrinking it lets the fine phase settle instead of jittering around it.
-                for group in optim.param_groups:
-                    group["lr"] *= lr_decay
-            if tol is not None and float((torch.cat([rho, phi]) - good_xi).norm()) < tol:
+                optim.lr *= lr_decay
+            if tol is not None and float(np.linalg.norm(state[:6] - good[:6])) < tol:
                 converged = True
                 break
         # A phase that ran out normally keeps its last step; one that hit a non-finite loss
         # falls back to the last pose with a finite loss.
-        fallback = nonfinite or not history
-        final_xi = good_xi if fallback else torch.cat([rho, phi])
-        final_expo = good_expo if fallback else expo
-        T = se3_exp(final_xi) @ T_start
+        final = good if (nonfinite or not history) else state
+        T = torch.from_numpy(se3_exp_np(final[:6]) @ T_start_np)
         losses = np.stack(history) if history else np.zeros((0, int(weights.numel())))
         last_render = objective.output
         if last_render is not None:
             last_render = subset.whole_map_output(last_render)
         return PhaseResult(T, it, losses, converged, nonfinite, last_render,
-                           (time.perf_counter() - t0) * 1e3, (float(final_expo[0]), float(final_expo[1])))
+                           (time.perf_counter() - t0) * 1e3, (float(final[6]), float(final[7])), optim)
 
     def background_loss(self, gmap: GaussianMap, T_w2c: Tensor, frame: TrackingFrame,
                         exposure: tuple[float, float] = (0.0, 0.0)) -> float:
@@ -188,7 +213,7 @@ class Tracker:
             subset = ViewSubset(gmap, T_w2c.to(torch.float32), frame.intrinsics)
             objective = pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
                                   self.render_settings, self.cfg.exposure)
-            return float(objective.evaluate(torch.zeros(6, dtype=torch.float64), T_w2c.to(torch.float64), exposure)[0])
+            return float(objective.evaluate(np.zeros(6), T_w2c.to(torch.float64).numpy(), exposure)[0])
 
     def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame,
                exposure: tuple[float, float] = (0.0, 0.0)) -> tuple[PhaseResult, LossFlows]:
@@ -206,8 +231,10 @@ class Tracker:
         return res, flows
 
     def fine(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, included_ids: set[int],
-             exposure: tuple[float, float] = (0.0, 0.0)) -> PhaseResult:
-        """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``."""
+             exposure: tuple[float, float] = (0.0, 0.0), coarse: PhaseResult | None = None) -> PhaseResult:
+        """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``;
+        with ``tracking.fine_warm_start``, Adam goes on from ``coarse``'s moments."""
         weights = torch.tensor([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
         return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters, tol=self.cfg.fine_tol,
-                              lr_decay=self.cfg.fine_lr_decay, exposure=exposure, lr_scale=self.cfg.fine_lr_scale)
+                              lr_decay=self.cfg.fine_lr_decay, exposure=exposure, lr_scale=self.cfg.fine_lr_scale,
+                              warm=coarse.optimizer if (self.cfg.fine_warm_start and coarse is not None) else None)

@@ -179,6 +179,20 @@ inline void for_each_tile(const float* P, const Camera& cam, int tiles_x, F&& f)
   int py0 = std::max(0, (int)std::ceil(P[P_MY] - ry));
   int py1 = std::min(cam.height - 1, (int)std::floor(P[P_MY] + ry));
   if (py0 > py1) return;
+  if (py0 / TILE == py1 / TILE) {
+    // Within one tile row (most Gaussians at tracking resolution): if the bounding box
+    // is within one tile column too, that tile is the only candidate. It is listed even in
+    // the rare case that the ellipse misses every pixel centre in it: alpha < 1/255 there,
+    // so the entry draws nothing and the render is the same.
+    float rx = std::sqrt(P[P_QB] * P[P_SXX]) + 1e-3f;
+    int px0 = std::max(0, (int)std::ceil(P[P_MX] - rx));
+    int px1 = std::min(cam.width - 1, (int)std::floor(P[P_MX] + rx));
+    if (px0 > px1) return;
+    if (px0 / TILE == px1 / TILE) {
+      f((py0 / TILE) * tiles_x + px0 / TILE);
+      return;
+    }
+  }
   for (int ty = py0 / TILE; ty <= py1 / TILE; ++ty) {
     float ya = (float)std::max(py0, ty * TILE), yb = (float)std::min(py1, ty * TILE + TILE - 1);
     float xmin, xmax;
@@ -193,25 +207,68 @@ inline void for_each_tile(const float* P, const Camera& cam, int tiles_x, F&& f)
 // ---------------------------------------------------------------------------------------
 // Projection
 // ---------------------------------------------------------------------------------------
+// The view-independent part of a Gaussian's projection, which tracking's tens of renders
+// per frame of one map can share: world covariance Sigma_W = (R S)(R S)^T (upper triangle),
+// opacity, and whether every parameter is usable.
+enum WorldField { WF_S00, WF_S01, WF_S02, WF_S11, WF_S12, WF_S22, WF_OP, WF_OK, WF_STRIDE };
+
+// Sigma_W = (R S)(R S)^T of Gaussian i into W[WF_S00 .. WF_S22] (one routine for the
+// forward and the backward, so both round it alike).
+inline void world_covariance(const float* quats, const float* log_scales, int64_t i, float* W) {
+  float qn[4], R[9];
+  quat_to_rot(quats + 4 * i, qn, R);
+  float s[3] = {std::exp(log_scales[3 * i]), std::exp(log_scales[3 * i + 1]), std::exp(log_scales[3 * i + 2])};
+  float M[9];
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) M[3 * r + c] = R[3 * r + c] * s[c];
+  auto sw = [&](int r, int c) { return M[3 * r] * M[3 * c] + M[3 * r + 1] * M[3 * c + 1] + M[3 * r + 2] * M[3 * c + 2]; };
+  W[WF_S00] = sw(0, 0); W[WF_S01] = sw(0, 1); W[WF_S02] = sw(0, 2);
+  W[WF_S11] = sw(1, 1); W[WF_S12] = sw(1, 2); W[WF_S22] = sw(2, 2);
+}
+
+// Fills W (WF_STRIDE floats) for Gaussian i; WF_OK = 0 for a non-finite parameter or a zero
+// quaternion (the Gaussian is rejected: no pixels, zero gradients).
+inline void world_part(const float* means, const float* quats, const float* log_scales, const float* colors,
+                       const float* opac_logits, int64_t i, float* W) {
+  std::fill(W, W + WF_STRIDE, 0.0f);
+  bool finite = std::isfinite(opac_logits[i]);
+  float qn2 = 0.0f;
+  for (int k = 0; k < 3; ++k)
+    finite = finite && std::isfinite(means[3 * i + k]) && std::isfinite(log_scales[3 * i + k]) &&
+             std::isfinite(colors[3 * i + k]);
+  for (int k = 0; k < 4; ++k) {
+    finite = finite && std::isfinite(quats[4 * i + k]);
+    qn2 += quats[4 * i + k] * quats[4 * i + k];
+  }
+  if (!finite || !(qn2 > 0.0f) || !std::isfinite(qn2)) return;
+  world_covariance(quats, log_scales, i, W);
+  W[WF_OP] = 1.0f / (1.0f + std::exp(-opac_logits[i]));
+  W[WF_OK] = 1.0f;
+}
+
+inline void world_cov(const float* W, float Sw[9]) {
+  Sw[0] = W[WF_S00]; Sw[1] = Sw[3] = W[WF_S01]; Sw[2] = Sw[6] = W[WF_S02];
+  Sw[4] = W[WF_S11]; Sw[5] = Sw[7] = W[WF_S12]; Sw[8] = W[WF_S22];
+}
+
+// ---------------------------------------------------------------------------------------
+// Projection
+// ---------------------------------------------------------------------------------------
 // Returns the number of Gaussians rejected for a non-finite parameter or a zero quaternion;
 // they are marked invalid (no pixels, zero gradients) rather than poisoning the image.
+// ``world``: the Gaussians' world_part table [N, WF_STRIDE], or null to compute it here.
 int64_t project_forward(const float* means, const float* quats, const float* log_scales, const float* colors,
-                        const float* opac_logits, const float* V, const Camera& cam, int64_t N, float* proj) {
+                        const float* opac_logits, const float* world, const float* V, const Camera& cam, int64_t N,
+                        float* proj) {
   int64_t n_rejected = 0;
 #pragma omp parallel for schedule(static) num_threads(num_threads()) reduction(+ : n_rejected)
   for (int64_t i = 0; i < N; ++i) {
     float* P = proj + i * P_STRIDE;
     std::fill(P, P + P_STRIDE, 0.0f);
-    bool finite = std::isfinite(opac_logits[i]);
-    float qn2 = 0.0f;
-    for (int k = 0; k < 3; ++k)
-      finite = finite && std::isfinite(means[3 * i + k]) && std::isfinite(log_scales[3 * i + k]) &&
-               std::isfinite(colors[3 * i + k]);
-    for (int k = 0; k < 4; ++k) {
-      finite = finite && std::isfinite(quats[4 * i + k]);
-      qn2 += quats[4 * i + k] * quats[4 * i + k];
-    }
-    if (!finite || !(qn2 > 0.0f) || !std::isfinite(qn2)) {
+    float W_own[WF_STRIDE];
+    const float* W = world ? world + i * WF_STRIDE : W_own;
+    if (!world) world_part(means, quats, log_scales, colors, opac_logits, i, W_own);
+    if (W[WF_OK] == 0.0f) {
       ++n_rejected;
       continue;
     }
@@ -220,19 +277,11 @@ int64_t project_forward(const float* means, const float* quats, const float* log
     float py = V[4] * mu[0] + V[5] * mu[1] + V[6] * mu[2] + V[7];
     float pz = V[8] * mu[0] + V[9] * mu[1] + V[10] * mu[2] + V[11];
     if (!(pz > cam.near) || !std::isfinite(px) || !std::isfinite(py) || !std::isfinite(pz)) continue;
-    float op = 1.0f / (1.0f + std::exp(-opac_logits[i]));
+    const float op = W[WF_OP];
     if (!(op >= ALPHA_MIN)) continue;  // cannot reach the alpha threshold anywhere
 
-    float qn[4], R[9];
-    quat_to_rot(quats + 4 * i, qn, R);
-    float s[3] = {std::exp(log_scales[3 * i]), std::exp(log_scales[3 * i + 1]), std::exp(log_scales[3 * i + 2])};
-    // M = R S; Sigma_W = M M^T
-    float M[9];
-    for (int r = 0; r < 3; ++r)
-      for (int c = 0; c < 3; ++c) M[3 * r + c] = R[3 * r + c] * s[c];
     float Sw[9];
-    for (int r = 0; r < 3; ++r)
-      for (int c = 0; c < 3; ++c) Sw[3 * r + c] = M[3 * r] * M[3 * c] + M[3 * r + 1] * M[3 * c + 1] + M[3 * r + 2] * M[3 * c + 2];
+    world_cov(W, Sw);
     // Sigma_c = Rv Sw Rv^T
     const float Rv[9] = {V[0], V[1], V[2], V[4], V[5], V[6], V[8], V[9], V[10]};
     float T1[9], Sc[9];
@@ -361,7 +410,32 @@ inline bool reachable_rows(const float* P, int y0, int& r0, int& r1) {
   return r0 <= r1;
 }
 
+// The world_part table of ``world`` for N Gaussians, or null when it is empty (compute inline).
+const float* world_table(const torch::Tensor& world, int64_t N) {
+  if (world.numel() == 0) return nullptr;
+  TORCH_CHECK(world.dtype() == torch::kFloat32 && world.is_contiguous() && world.dim() == 2 &&
+                  world.size(0) == N && world.size(1) == WF_STRIDE,
+              "world table must be contiguous float32 [N, ", (int)WF_STRIDE, "] from world_table()");
+  return world.data_ptr<float>();
+}
+
 }  // namespace
+
+// The view-independent per-Gaussian table [N, WF_STRIDE] that forward / backward accept:
+// made once for a map that many views render (tracking), it spares every render the
+// quaternion, scale and covariance work.
+torch::Tensor world_table_of(torch::Tensor means, torch::Tensor quats, torch::Tensor log_scales, torch::Tensor colors,
+                             torch::Tensor opac_logits) {
+  TORCH_CHECK(means.dtype() == torch::kFloat32 && means.is_contiguous(), "means must be contiguous float32");
+  const int64_t N = means.size(0);
+  torch::Tensor world = torch::empty({N, (int64_t)WF_STRIDE}, torch::TensorOptions().dtype(torch::kFloat32));
+  float* W = world.data_ptr<float>();
+  const float *mu = means.data_ptr<float>(), *q = quats.data_ptr<float>(), *ls = log_scales.data_ptr<float>();
+  const float *col = colors.data_ptr<float>(), *op = opac_logits.data_ptr<float>();
+#pragma omp parallel for schedule(static) num_threads(num_threads())
+  for (int64_t i = 0; i < N; ++i) world_part(mu, q, ls, col, op, i, W + i * WF_STRIDE);
+  return world;
+}
 
 // ---------------------------------------------------------------------------------------
 // Forward
@@ -370,8 +444,9 @@ std::vector<torch::Tensor> forward(torch::Tensor means, torch::Tensor quats, tor
                                    torch::Tensor colors, torch::Tensor opac_logits, torch::Tensor viewmat,
                                    double fx, double fy, double cx, double cy, int64_t W, int64_t H,
                                    double near, double eps2d, std::vector<double> lims,
-                                   std::vector<double> background) {
+                                   std::vector<double> background, torch::Tensor world) {
   TORCH_CHECK(means.dtype() == torch::kFloat32 && means.is_contiguous(), "means must be contiguous float32");
+  const float* WT = world_table(world, means.size(0));
   TORCH_CHECK(background.size() == 3, "background must have 3 values");
   const Camera cam = make_camera(fx, fy, cx, cy, W, H, near, eps2d, lims);
   const int64_t N = means.size(0);
@@ -383,7 +458,7 @@ std::vector<torch::Tensor> forward(torch::Tensor means, torch::Tensor quats, tor
   PhaseTimer timer;
   torch::Tensor proj = torch::empty({N, (int64_t)P_STRIDE}, f32);
   const int64_t n_rejected = project_forward(means.data_ptr<float>(), quats.data_ptr<float>(), log_scales.data_ptr<float>(),
-                  colors.data_ptr<float>(), opac_logits.data_ptr<float>(), viewmat.data_ptr<float>(), cam, N,
+                  colors.data_ptr<float>(), opac_logits.data_ptr<float>(), WT, viewmat.data_ptr<float>(), cam, N,
                   proj.data_ptr<float>());
   const float* PJ = proj.data_ptr<float>();
   timer.lap("project");
@@ -486,7 +561,7 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
                                     torch::Tensor grad_color, torch::Tensor grad_depth, torch::Tensor grad_alpha,
                                     double fx, double fy, double cx, double cy, int64_t W, int64_t H, double near,
                                     double eps2d, std::vector<double> lims, std::vector<double> background,
-                                    bool need_map_grads, bool need_view_grad) {
+                                    bool need_map_grads, bool need_view_grad, torch::Tensor world) {
   const Camera cam = make_camera(fx, fy, cx, cy, W, H, near, eps2d, lims);
   const int64_t N = means.size(0);
   const int tiles_x = (cam.width + TILE - 1) / TILE, tiles_y = (cam.height + TILE - 1) / TILE;
@@ -502,6 +577,7 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
   const float* GD = grad_depth.data_ptr<float>();
   const float* GA = grad_alpha.data_ptr<float>();
   const float bg0 = (float)background[0], bg1 = (float)background[1], bg2 = (float)background[2];
+  const float* WT = world_table(world, N);
 
   PhaseTimer timer;
   std::vector<float> isect_grad((size_t)n_isect * G_STRIDE, 0.0f);
@@ -620,14 +696,18 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
       const float* mu = MU + 3 * i;
       float pc[3];
       for (int r = 0; r < 3; ++r) pc[r] = Rv[3 * r] * mu[0] + Rv[3 * r + 1] * mu[1] + Rv[3 * r + 2] * mu[2] + V[4 * r + 3];
-      float qn[4], R[9];
-      quat_to_rot(Q + 4 * i, qn, R);
-      float s[3] = {std::exp(LS[3 * i]), std::exp(LS[3 * i + 1]), std::exp(LS[3 * i + 2])};
-      float M[9], Sw[9], T1[9], Sc[9];
-      for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 3; ++c) M[3 * r + c] = R[3 * r + c] * s[c];
-      for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 3; ++c) Sw[3 * r + c] = M[3 * r] * M[3 * c] + M[3 * r + 1] * M[3 * c + 1] + M[3 * r + 2] * M[3 * c + 2];
+      // Sigma_W exactly as the forward had it (from the shared table, or made the same way)
+      float W_own[WF_STRIDE];
+      const float* Wi = WT ? WT + i * WF_STRIDE : W_own;
+      if (!WT) world_covariance(Q, LS, i, W_own);
+      float qn[4], R[9], s[3], M[9], Sw[9], T1[9], Sc[9];
+      world_cov(Wi, Sw);
+      if (need_map_grads) {
+        quat_to_rot(Q + 4 * i, qn, R);
+        for (int c = 0; c < 3; ++c) s[c] = std::exp(LS[3 * i + c]);
+        for (int r = 0; r < 3; ++r)
+          for (int c = 0; c < 3; ++c) M[3 * r + c] = R[3 * r + c] * s[c];
+      }
       for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 3; ++c) T1[3 * r + c] = Rv[3 * r] * Sw[c] + Rv[3 * r + 1] * Sw[3 + c] + Rv[3 * r + 2] * Sw[6 + c];
       for (int r = 0; r < 3; ++r)
@@ -742,10 +822,15 @@ std::vector<torch::Tensor> pose_terms_backward(torch::Tensor grad_sums, torch::T
                                                double covered);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &forward, "Gassidy CPU rasterizer forward");
-  m.def("backward", &backward, "Gassidy CPU rasterizer backward");
-  m.def("segment_sums_forward", &segment_sums_forward, "per-pixel-set sums of the tracking loss terms");
-  m.def("segment_sums_backward", &segment_sums_backward, "gradient of segment_sums_forward");
-  m.def("pose_terms_forward", &pose_terms_forward, "segment sums of the tracking loss from the raw render");
-  m.def("pose_terms_backward", &pose_terms_backward, "gradient of pose_terms_forward");
+  // Every entry point releases the GIL while it computes (none touches a Python object):
+  // tracking and the mapping thread call the kernel concurrently, and holding it made them
+  // take turns (threaded mapping was slower than sequential on two cores).
+  using release = py::call_guard<py::gil_scoped_release>;
+  m.def("forward", &forward, "Gassidy CPU rasterizer forward", release());
+  m.def("backward", &backward, "Gassidy CPU rasterizer backward", release());
+  m.def("world_table", &world_table_of, "view-independent per-Gaussian table for forward / backward", release());
+  m.def("segment_sums_forward", &segment_sums_forward, "per-pixel-set sums of the tracking loss terms", release());
+  m.def("segment_sums_backward", &segment_sums_backward, "gradient of segment_sums_forward", release());
+  m.def("pose_terms_forward", &pose_terms_forward, "segment sums of the tracking loss from the raw render", release());
+  m.def("pose_terms_backward", &pose_terms_backward, "gradient of pose_terms_forward", release());
 }
