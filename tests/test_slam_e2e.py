@@ -59,11 +59,11 @@ def walking_baseline_spec_seeding():
 def test_walking_beats_the_static_baseline(walking_spec_seeding, walking_baseline_spec_seeding):
     """One distant walker covers 7 % of the view, so the baseline is hurt only a little.
     With SPEC section 5's seeding (every keyframe seeds all usable pixels) and sequential
-    mapping: Gassidy 1.40 cm, baseline 1.49 cm (one thread; 1.35 vs 1.51 before the fused
-    tracking loss and the joint probation fit, 1.23-1.41 vs 1.63 with earlier tracking
-    settings). With the default seeding (only where the map lacks the
-    surface or its colour, chosen on the real crowd slice: 3.42 against 4.73 cm there) the
-    two are level on this scene (1.90 vs 1.75 cm): recorded in the README, not hidden here.
+    mapping: Gassidy 1.25 cm, baseline 1.47 cm (one thread; with the warm-started fine
+    phase of speed round 4; 1.40 vs 1.49 before it, 1.35 vs 1.51 before the fused tracking
+    loss and the joint probation fit). With the default seeding (only where the map lacks
+    the surface or its colour, chosen on the real crowd slice) 1.49 vs 1.73 cm (the two
+    were level, 1.90 vs 1.75, before round 4).
     The hard synthetic scene and the real crowd slice carry the claim."""
     ate, base = walking_spec_seeding[0], walking_baseline_spec_seeding[0]
     assert ate < 0.95 * base, f"Gassidy {ate:.2f} cm vs baseline {base:.2f} cm"

@@ -14,7 +14,9 @@
 // - race-free gradients: each (tile, Gaussian) intersection owns its gradient slot, so
 //   threads never write the same float; slots are reduced per Gaussian afterwards;
 // - projection, binning and the projection backward are here too: in PyTorch they
-//   dominate at low resolution.
+//   dominate at low resolution; the view-independent half of the projection (world
+//   covariance, opacity) can come from a table made once for many renders of one map;
+// - every entry point releases the GIL (the tracking and mapping threads render at once).
 #include <torch/extension.h>
 
 #include <algorithm>
@@ -205,7 +207,7 @@ inline void for_each_tile(const float* P, const Camera& cam, int tiles_x, F&& f)
 }
 
 // ---------------------------------------------------------------------------------------
-// Projection
+// The view-independent part of the projection
 // ---------------------------------------------------------------------------------------
 // The view-independent part of a Gaussian's projection, which tracking's tens of renders
 // per frame of one map can share: world covariance Sigma_W = (R S)(R S)^T (upper triangle),
