@@ -49,7 +49,23 @@ inline void add_pixel(double* row, const float* rendered_rgb, const float* rgb, 
   row[3] += 1.0;
 }
 
-torch::Tensor sums_tensor(const std::vector<double>& acc, int64_t n_slots) {
+// Calls f(p, s) for every pixel p whose set s = slots[p] is one of the n_slots (the rest,
+// slots[p] == n_slots, belong to no set).
+template <typename F>
+inline void for_each_set_pixel(const torch::Tensor& slots, int64_t n_slots, F&& f) {
+  const int64_t n = slots.numel();
+  const int64_t* sl = slots.data_ptr<int64_t>();
+  for (int64_t p = 0; p < n; ++p) {
+    const int64_t s = sl[p];
+    if (s >= 0 && s < n_slots) f(p, s);
+  }
+}
+
+// sums [n_slots, 4] float64 of add(row of set s, p) over the set pixels.
+template <typename F>
+torch::Tensor set_sums(const torch::Tensor& slots, int64_t n_slots, F&& add) {
+  std::vector<double> acc(static_cast<size_t>(n_slots) * 4, 0.0);
+  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s) { add(acc.data() + 4 * s, p); });
   auto out = torch::empty({n_slots, 4}, torch::kFloat64);
   std::copy(acc.begin(), acc.end(), out.data_ptr<double>());
   return out;
@@ -62,20 +78,14 @@ torch::Tensor sums_tensor(const std::vector<double>& acc, int64_t n_slots) {
 torch::Tensor segment_sums_forward(torch::Tensor rgb_r, torch::Tensor depth_r, torch::Tensor rgb, torch::Tensor depth,
                                    torch::Tensor slots, int64_t n_slots) {
   check_inputs(rgb_r, depth_r, rgb, depth, slots);
-  const int64_t n = slots.numel();
   const float* rr = rgb_r.data_ptr<float>();
   const float* dr = depth_r.data_ptr<float>();
   const float* ro = rgb.data_ptr<float>();
   const float* dob = depth.data_ptr<float>();
-  const int64_t* sl = slots.data_ptr<int64_t>();
-  std::vector<double> acc(static_cast<size_t>(n_slots) * 4, 0.0);
-  for (int64_t p = 0; p < n; ++p) {
-    const int64_t s = sl[p];
-    if (s < 0 || s >= n_slots) continue;
+  return set_sums(slots, n_slots, [&](double* row, int64_t p) {
     const float d = dob[p];
-    add_pixel(acc.data() + 4 * s, rr + 3 * p, ro + 3 * p, std::isfinite(d) && d > 0.f, dr[p], d);
-  }
-  return sums_tensor(acc, n_slots);
+    add_pixel(row, rr + 3 * p, ro + 3 * p, std::isfinite(d) && d > 0.f, dr[p], d);
+  });
 }
 
 // grad_sums [n_slots, 4] (only columns 0 and 1 carry gradient). Returns (grad_rgb_r [.., 3],
@@ -83,7 +93,6 @@ torch::Tensor segment_sums_forward(torch::Tensor rgb_r, torch::Tensor depth_r, t
 std::vector<torch::Tensor> segment_sums_backward(torch::Tensor grad_sums, torch::Tensor rgb_r, torch::Tensor depth_r,
                                                  torch::Tensor rgb, torch::Tensor depth, torch::Tensor slots) {
   check_inputs(rgb_r, depth_r, rgb, depth, slots);
-  const int64_t n = slots.numel();
   const int64_t n_slots = grad_sums.size(0);
   auto g = grad_sums.to(torch::kFloat64).contiguous();
   const double* gs = g.data_ptr<double>();
@@ -95,22 +104,19 @@ std::vector<torch::Tensor> segment_sums_backward(torch::Tensor grad_sums, torch:
   const float* dr = depth_r.data_ptr<float>();
   const float* ro = rgb.data_ptr<float>();
   const float* dob = depth.data_ptr<float>();
-  const int64_t* sl = slots.data_ptr<int64_t>();
-  for (int64_t p = 0; p < n; ++p) {
-    const int64_t s = sl[p];
-    if (s < 0 || s >= n_slots) continue;
+  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s) {
     const float g_pho = static_cast<float>(gs[4 * s] / 3.0);
     const float g_geo = static_cast<float>(gs[4 * s + 1]);
     for (int c = 0; c < 3; ++c) gr[3 * p + c] = g_pho * sgn(rr[3 * p + c] - ro[3 * p + c]);
     const float d = dob[p];
     if (std::isfinite(d) && d > 0.f) gd[p] = g_geo * sgn(dr[p] - d);
-  }
+  });
   return {grad_rgb, grad_depth};
 }
 
 // ---------------------------------------------------------------------------------------
 // The same sums straight from the rasterizer's raw outputs, for the tracker's pose-only
-// iterations (gassidy_core/slam/tracking.py, _FusedPoseLoss): the expected depth
+// iterations (gassidy_core/slam/pose_loss.py, FusedPoseLoss): the expected depth
 // (depth_acc / alpha where alpha > alpha_min, else 0), the affine exposure
 // (gain * color + bias) and the covered-pixel rule of the depth term (observed depth
 // counts only where alpha > covered) are folded into the one pass, so an iteration runs
@@ -150,21 +156,15 @@ torch::Tensor pose_terms_forward(torch::Tensor color, torch::Tensor depth_acc, t
                                  torch::Tensor depth, torch::Tensor slots, int64_t n_slots, double gain, double bias,
                                  double alpha_min, double covered) {
   check_pose_inputs(color, depth_acc, alpha, rgb, depth, slots);
-  const int64_t n = slots.numel();
   const float* C = color.data_ptr<float>();
   const float* DA = depth_acc.data_ptr<float>();
   const float* A = alpha.data_ptr<float>();
   const float* ro = rgb.data_ptr<float>();
   const float* dob = depth.data_ptr<float>();
-  const int64_t* sl = slots.data_ptr<int64_t>();
-  std::vector<double> acc(static_cast<size_t>(n_slots) * 4, 0.0);
-  for (int64_t p = 0; p < n; ++p) {
-    const int64_t s = sl[p];
-    if (s < 0 || s >= n_slots) continue;
+  return set_sums(slots, n_slots, [&](double* row, int64_t p) {
     const PosePixel px = pose_pixel(C, DA, A, dob, p, (float)gain, (float)bias, (float)alpha_min, (float)covered);
-    add_pixel(acc.data() + 4 * s, px.col, ro + 3 * p, px.valid, px.d_r, dob[p]);
-  }
-  return sums_tensor(acc, n_slots);
+    add_pixel(row, px.col, ro + 3 * p, px.valid, px.d_r, dob[p]);
+  });
 }
 
 // grad_sums [n_slots, 4] (columns 0 and 1). Returns (grad_color [.., 3], grad_depth_acc,
@@ -174,7 +174,6 @@ std::vector<torch::Tensor> pose_terms_backward(torch::Tensor grad_sums, torch::T
                                                torch::Tensor slots, double gain, double bias, double alpha_min,
                                                double covered) {
   check_pose_inputs(color, depth_acc, alpha, rgb, depth, slots);
-  const int64_t n = slots.numel();
   const int64_t n_slots = grad_sums.size(0);
   auto g = grad_sums.to(torch::kFloat64).contiguous();
   const double* gs = g.data_ptr<double>();
@@ -189,12 +188,9 @@ std::vector<torch::Tensor> pose_terms_backward(torch::Tensor grad_sums, torch::T
   const float* A = alpha.data_ptr<float>();
   const float* ro = rgb.data_ptr<float>();
   const float* dob = depth.data_ptr<float>();
-  const int64_t* sl = slots.data_ptr<int64_t>();
   const float fgain = (float)gain;
   double g_log_gain = 0.0, g_bias = 0.0;
-  for (int64_t p = 0; p < n; ++p) {
-    const int64_t s = sl[p];
-    if (s < 0 || s >= n_slots) continue;
+  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s) {
     const PosePixel px = pose_pixel(C, DA, A, dob, p, fgain, (float)bias, (float)alpha_min, (float)covered);
     const float g_pho = static_cast<float>(gs[4 * s] / 3.0);
     for (int c = 0; c < 3; ++c) {
@@ -208,7 +204,7 @@ std::vector<torch::Tensor> pose_terms_backward(torch::Tensor grad_sums, torch::T
       gd[p] = g_d / A[p];
       ga[p] = -g_d * px.d_r / A[p];
     }
-  }
+  });
   auto grad_exposure = torch::tensor({g_log_gain, g_bias}, torch::kFloat64);
   return {grad_color, grad_depth, grad_alpha, grad_exposure};
 }
