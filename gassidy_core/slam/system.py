@@ -154,7 +154,7 @@ class SlamSystem:
         self.threads = ThreadBudget(cfg.slam.threads)
         self.map_worker = MapWorker(self.mapper, self.gaussians, cfg.mapping.threaded,
                                     team_threads=self._mapper_team(),
-                                    waiting_threads=cfg.slam.threads or usable_cores())
+                                    waiting_threads=self._mapper_team(tracker_waiting=True))
         self.n_frames = 0                       # frames processed so far
         self._map_job_frame: int | None = None  # n_frames when the job being mapped was submitted
         self.mapping_wall_ms = 0.0              # the mapping thread's time on finished jobs
@@ -174,14 +174,15 @@ class SlamSystem:
 
     # ------------------------------------------------------------------ threads and mapping
 
-    def _mapper_team(self) -> int:
+    def _mapper_team(self, tracker_waiting: bool = False) -> int:
         """OpenMP threads of mapping: ``slam.threads``, else half the cores on the mapping
-        thread (all of them while the tracker waits for it) and all of them inline. Like
-        tracking's, mapping's result does not depend on the team size (tested)."""
+        thread, all of them while the tracker waits for it (``tracker_waiting``) and all of
+        them inline. Like tracking's, mapping's result does not depend on the team size
+        (tested)."""
         if self.cfg.slam.threads > 0:
             return self.cfg.slam.threads
         cores = usable_cores()
-        return max(1, cores // 2) if self.cfg.mapping.threaded else cores
+        return max(1, cores // 2) if self.cfg.mapping.threaded and not tracker_waiting else cores
 
     def _tracker_team(self) -> int:
         """OpenMP threads of the tracking thread for the next frame (:mod:`.threads`): the

@@ -141,13 +141,13 @@ class Tracker:
         self.cfg = cfg
         self.render_settings = render_settings
 
-    def _optimise(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, weights: Tensor,
+    def _optimise(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, weights: np.ndarray,
                   max_iters: int, tol: float | None, lr_decay: float = 1.0,
                   exposure: tuple[float, float] = (0.0, 0.0), lr_scale: float = 1.0,
                   warm: Adam | None = None) -> PhaseResult:
         """Minimise ``sum_c weights[c] * L_c`` over the pose; record every L_c per iteration.
 
-        weights: Tensor  # [1 + M] 1 for the components that drive the pose, 0 otherwise
+        weights: np.ndarray  # [1 + M] 1 for the components that drive the pose, 0 otherwise
         exposure         # (a, b) to start from; optimised with the pose when tracking.exposure
         warm             # an earlier phase's optimizer whose moment estimates this one goes on from
         """
@@ -166,8 +166,7 @@ class Tracker:
         subset = ViewSubset(gmap, T_start.to(torch.float32), frame.intrinsics)
         objective = pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
                               self.render_settings, self.cfg.exposure)
-        weights_np = weights.double().numpy()
-        used = weights_np > 0
+        used = weights > 0
 
         it = 0
         for it in range(1, max_iters + 1):
@@ -181,7 +180,7 @@ class Tracker:
             if np.isnan(driving).all():
                 break  # no pixel of the driving components: nothing to optimise on
             good = state.copy()
-            g_xi, g_expo = objective.gradient(weights_np)
+            g_xi, g_expo = objective.gradient(weights)
             grad = np.concatenate([g_xi, g_expo])
             if not np.isfinite(grad).all():
                 nonfinite = True
@@ -198,7 +197,7 @@ class Tracker:
         # falls back to the last pose with a finite loss.
         final = good if (nonfinite or not history) else state
         T = torch.from_numpy(se3_exp_np(final[:6]) @ T_start_np)
-        losses = np.stack(history) if history else np.zeros((0, int(weights.numel())))
+        losses = np.stack(history) if history else np.zeros((0, weights.size))
         last_render = objective.output
         if last_render is not None:
             last_render = subset.whole_map_output(last_render)
@@ -218,8 +217,7 @@ class Tracker:
     def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame,
                exposure: tuple[float, float] = (0.0, 0.0)) -> tuple[PhaseResult, LossFlows]:
         """K iterations on the background loss; returns the phase and the loss flows."""
-        n = 1 + len(frame.object_ids)
-        weights = torch.zeros(n, dtype=torch.float32)
+        weights = np.zeros(1 + len(frame.object_ids))
         weights[0] = 1.0
         res = self._optimise(gmap, T_start, frame, weights, self.cfg.coarse_iters, tol=None, exposure=exposure)
         flows = None
@@ -234,7 +232,7 @@ class Tracker:
              exposure: tuple[float, float] = (0.0, 0.0), coarse: PhaseResult | None = None) -> PhaseResult:
         """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``;
         with ``tracking.fine_warm_start``, Adam goes on from ``coarse``'s moments."""
-        weights = torch.tensor([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
+        weights = np.array([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
         return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters, tol=self.cfg.fine_tol,
                               lr_decay=self.cfg.fine_lr_decay, exposure=exposure, lr_scale=self.cfg.fine_lr_scale,
                               warm=coarse.optimizer if (self.cfg.fine_warm_start and coarse is not None) else None)
