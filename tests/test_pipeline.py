@@ -392,6 +392,36 @@ def test_metrics_json_matches_independent_references(tmp_path):
     assert m["speed"]["fps"] == pytest.approx(n / m["speed"]["wall_s"])
 
 
+def test_a_viewer_subscribed_before_the_run_sees_each_frame_after_it_is_on_disk(tmp_path):
+    """The viewer subscribes to the bus before run_sequence attaches its writer; the writer
+    must still go first, so every frame a viewer (or the soak's sampler) counts is already in
+    trajectory.txt and decisions.jsonl."""
+    out = tmp_path / "run"
+    seen: list[tuple[int, int, int]] = []
+
+    def viewer(event):
+        if isinstance(event, FrameProcessed):
+            n_traj = (out / "trajectory.txt").read_text().count("\n") - 1   # the header line
+            n_dec = (out / "decisions.jsonl").read_text().count("\n")
+            seen.append((event.frame, n_traj, n_dec))
+
+    bus = EventBus()
+    bus.subscribe(viewer)
+    ds = SyntheticDataset("walking", n_frames=4, width=W, height=H)
+    run_sequence(ds, GroundTruthSegmenter(), fast_cfg(), out, bus=bus, progress=False, system_factory=fake_factory())
+    assert seen == [(k, k + 1, k + 1) for k in range(4)]
+
+
+def test_event_bus_subscribe_first_goes_before_earlier_subscribers():
+    bus, calls = EventBus(), []
+    bus.subscribe(lambda e: calls.append(("a", e)))
+    unsubscribe = bus.subscribe(lambda e: calls.append(("b", e)), first=True)
+    bus.publish(1)
+    unsubscribe()
+    bus.publish(2)
+    assert calls == [("b", 1), ("a", 1), ("a", 2)]
+
+
 def test_baseline_never_hands_instances_to_the_system_and_skips_segmentation_without_labels(tmp_path):
     calls = []
 

@@ -171,12 +171,16 @@ class EventBus:
         self._lock = threading.Lock()
         self.failures: list[tuple[str, str]] = []  # (callback name, error) of removed callbacks
 
-    def subscribe(self, callback: Callback) -> Callable[[], None]:
-        """Add ``callback(event)``; returns a function that unsubscribes it."""
+    def subscribe(self, callback: Callback, *, first: bool = False) -> Callable[[], None]:
+        """Add ``callback(event)``, after the others or (``first``) before them; returns a
+        function that unsubscribes it."""
         if not callable(callback):
             raise TypeError(f"EventBus.subscribe: {callback!r} is not callable")
         with self._lock:
-            self._subscribers.append(callback)
+            if first:
+                self._subscribers.insert(0, callback)
+            else:
+                self._subscribers.append(callback)
         return lambda: self.unsubscribe(callback)
 
     def unsubscribe(self, callback: Callback) -> None:

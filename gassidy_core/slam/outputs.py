@@ -174,7 +174,9 @@ class _LineFile:
 class RunWriter:
     """Writes a run's output folder from the core's events.
 
-    Subscribe it to the bus (``RunWriter(out).attach(bus)`` or ``bus.subscribe(writer)``):
+    Subscribe it to the bus with ``RunWriter(out).attach(bus)``, which puts it before the
+    bus's other consumers (a viewer subscribed earlier included), so a frame is in the files
+    before anyone else sees it:
     ``RunStarted`` writes config.yaml, every ``FrameProcessed`` appends one trajectory
     line and one decisions line, ``RunFinished`` writes metrics.json and closes the files.
     The map is not an event: the system calls :meth:`write_map` with the final map.
@@ -215,7 +217,8 @@ class RunWriter:
     # ------------------------------------------------------------------ events
 
     def attach(self, bus: EventBus) -> "RunWriter":
-        bus.subscribe(self)
+        """Subscribe before every other consumer: a frame a viewer shows is on disk already."""
+        bus.subscribe(self, first=True)
         return self
 
     def __call__(self, event: Any) -> None:
