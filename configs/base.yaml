@@ -74,6 +74,9 @@ mapping:
                          # frames later (waiting for it if need be)
   seed_explained: false  # keyframes seed 1 in downsample_keyframe of all usable pixels, also where the map
                          # explains them already (SPEC 5); false: only where it does not (bounded map)
+  explained_alpha: 0.95  # (0, 1]; a keyframe pixel is explained (no new Gaussian) when the map renders it more
+                         # opaque than this and within 5 % of its depth
+  probation_downsample: 8  # >= 1; as downsample_first, for the probation copies of excluded objects
   reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped
                          # object can be judged static and return (false: none from dynamic pixels)
   carve_margin_m: 0.15   # >= 0; on keyframes remove Gaussians the sensor sees through (in front of every

@@ -429,6 +429,14 @@ class MappingConfig(_Section):
         "map already explains the view; false = only where it does not (at downsample_first), so the map "
         "grows with new surface only",
     )
+    explained_alpha: float = _field(
+        0.95, "a keyframe pixel is explained by the map (no new Gaussian there) when the map renders it at "
+        "more than this opaque and within 5 % of its depth", range=(0, 1), closed=_LEFT_OPEN,
+    )
+    probation_downsample: int = _field(
+        8, "keep one in this many pixels of a 640x480 frame (scaled like downsample_first) when re-seeding "
+        "an excluded object as probation Gaussians", range=(1, None),
+    )
     reseed_excluded: bool = _field(
         True, "on keyframes, re-seed excluded objects from their current pixels as probation Gaussians "
         "(hidden from tracking and from other views), so an object that stopped can be judged static "

@@ -44,12 +44,12 @@ from gassidy_core.slam.threads import set_thread_team
 # processing resolution the same number of Gaussians is seeded (see seed_gaussians).
 REFERENCE_PIXELS = 640 * 480
 
-# A pixel is "explained" by the map when it renders opaque and at the right depth.
-EXPLAINED_ALPHA = 0.95
 # Free-space carving compares a Gaussian with the nearest observed depth in this window.
 CARVE_WINDOW = 5
 # Seeded sigma as a fraction of the grid spacing (0.5 left visible gaps between splats).
 SEED_SIGMA_SPACING = 0.6
+# A pixel is "explained" by the map when it renders opaque (mapping.explained_alpha) and
+# within this fraction of its observed depth.
 EXPLAINED_DEPTH_FRAC = 0.05
 # Mapping's poses are fixed, so its view culling needs a margin only for the means' drift
 # during a fit (lr_means 1e-4 x 40 iterations is millimetres): 2 cm and no rotation.
@@ -149,7 +149,7 @@ class Mapper:
             view = ViewSubset(gmap, kf.T_w2c, self.intrinsics, rotation_rad=0.0,
                               translation_m=MAP_VIEW_TRANSLATION_M)
             out = render(*view.params, kf.T_w2c, self.intrinsics, self.render_settings)
-        explained = (out.alpha > EXPLAINED_ALPHA) & ((out.depth - kf.depth_m).abs() < EXPLAINED_DEPTH_FRAC * kf.depth_m)
+        explained = (out.alpha > self.cfg.explained_alpha) & ((out.depth - kf.depth_m).abs() < EXPLAINED_DEPTH_FRAC * kf.depth_m)
         return candidates & ~explained
 
     # ------------------------------------------------------------------ optimisation
@@ -254,7 +254,7 @@ class Mapper:
             candidates = (kf.id_image == oid) & (kf.depth_m > 0)
             if not bool(candidates.any()):
                 continue
-            gmap.add(self.seed_gaussians(kf, max(1, self.cfg.downsample_first // 4), candidates))
+            gmap.add(self.seed_gaussians(kf, self.cfg.probation_downsample, candidates))
             fitted.add(oid)
         n_new = len(gmap) - first_new
         if n_new:
