@@ -50,6 +50,19 @@ def test_bonn_inherits_and_overrides() -> None:
     cfg = load_config("bonn")
     assert cfg.mapping.downsample_first == 64
     assert cfg.mapping.downsample_keyframe == 256
+    assert cfg.mapping.probation_downsample == 16
+
+
+@pytest.mark.parametrize("name", ["base", "tum", "bonn", "synthetic"])
+def test_probation_copies_stay_at_four_times_the_first_frames_density(name) -> None:
+    """probation_downsample replaced a hard-coded downsample_first // 4; every shipped
+    config keeps the density its results were measured with."""
+    m = load_config(name).mapping
+    assert m.probation_downsample == m.downsample_first // 4
+
+
+def test_bonn_everything_else_from_base() -> None:
+    cfg = load_config("bonn")
     # Everything else comes from base.yaml.
     assert cfg.mapping.window_size == 8
     assert cfg.dynamics.theta == 0.999
