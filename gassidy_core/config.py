@@ -433,6 +433,11 @@ class MappingConfig(_Section):
         0.95, "a keyframe pixel is explained by the map (no new Gaussian there) when the map renders it at "
         "more than this opaque and within 5 % of its depth", range=(0, 1), closed=_LEFT_OPEN,
     )
+    max_density: float = _field(
+        0.0, "keyframes seed no pixel whose cell (twice the first frame's grid step) already holds this many "
+        "times the first frame's seeding density of Gaussians on the observed surface; bounds the map on a "
+        "scene seen again and again. 0 = no limit", range=(0, None),
+    )
     probation_downsample: int = _field(
         8, "keep one in this many pixels of a 640x480 frame (scaled like downsample_first) when re-seeding "
         "an excluded object as probation Gaussians", range=(1, None),

@@ -3,9 +3,13 @@ above ``mapping.explained_alpha`` and depth within 5 %). How far that bounds the
 depends on the threshold (issue 11, target 3): at 0.5 a room seen again and again from a
 wobbling camera adds next to nothing after the first frame; at the default 0.95 the
 first frame's fitted map leaves many pixels between the two, and keyframes keep filling
-them. Both are asserted, so a change in either shows."""
+them. ``mapping.max_density`` (off by default) stops seeding where a cell of the view
+already holds that many times the first frame's density. Each is asserted, so a change
+shows."""
 from __future__ import annotations
 
+import numpy as np
+import pytest
 import torch
 
 from gassidy_core.camera import Intrinsics
@@ -25,31 +29,49 @@ def _keyframe(index: int, f) -> Keyframe:
                     torch.zeros(H, W, dtype=torch.int64), T, 0.9)
 
 
-def _static_room(*sets: str) -> tuple[int, list[int], int]:
+def _static_room(*sets: str) -> tuple[int, list[int], list[int]]:
     """(Gaussians the first frame seeded, Gaussians each of 12 later keyframes added, the
-    map's size at the end): the static synthetic room, keyframes 5 frames apart at their
-    ground-truth poses."""
+    map's size after each of them): the static synthetic room, keyframes 5 frames apart
+    at their ground-truth poses."""
     seq = generate_sequence("static", n_frames=61, width=W, height=H, seed=1)
     cfg = load_config("synthetic", list(sets))
     mapper = Mapper(cfg.mapping, cfg.loss, seq.frames[0].intrinsics, RenderSettings())
     gmap = GaussianMap.empty()
     seeded = mapper.initialize(gmap, _keyframe(0, seq.frames[0])).n_new
-    added = [mapper.add_keyframe(gmap, _keyframe(i, seq.frames[5 * i]), set()).n_new for i in range(1, 13)]
-    return seeded, added, len(gmap)
+    added, sizes = [], []
+    for i in range(1, 13):
+        added.append(mapper.add_keyframe(gmap, _keyframe(i, seq.frames[5 * i]), set()).n_new)
+        sizes.append(len(gmap))
+    return seeded, added, sizes
+
+
+@pytest.fixture(scope="module")
+def default_room():
+    return _static_room()
 
 
 def test_a_static_room_seen_again_barely_grows_the_map_at_explained_alpha_half():
-    seeded, added, n_end = _static_room("mapping.explained_alpha=0.5")
+    seeded, added, sizes = _static_room("mapping.explained_alpha=0.5")
     assert max(added) < 0.05 * seeded, added
-    assert n_end < 1.25 * seeded, (seeded, added, n_end)
+    assert sizes[-1] < 1.25 * seeded, (seeded, added, sizes)
 
 
-def test_at_the_default_explained_alpha_keyframes_keep_filling_the_fitted_map():
+def test_at_the_default_explained_alpha_keyframes_keep_filling_the_fitted_map(default_room):
     """What the long run's growth comes from (README, long run): measured at 80x60, the
     first keyframe adds half as many as the first frame seeded and the map ends 90 %
     larger. If this stops holding, the default has become bounded: update the README."""
-    seeded, added, n_end = _static_room()
-    assert added[0] > 0.3 * seeded and n_end > 1.5 * seeded, (seeded, added, n_end)
+    seeded, added, sizes = default_room
+    assert added[0] > 0.3 * seeded and sizes[-1] > 1.5 * seeded, (seeded, added, sizes)
+
+
+def test_max_density_slows_the_growth_once_the_surface_is_dense(default_room):
+    """mapping.max_density 1.5 (off by default): measured at 80x60, the last six keyframes
+    grow the map by 3.0 % instead of 6.3 %, and it ends 7 % smaller."""
+    _, _, free = default_room
+    _, _, capped = _static_room("mapping.max_density=1.5")
+    late_free, late_capped = free[-1] - free[5], capped[-1] - capped[5]
+    assert capped[-1] < 0.97 * free[-1], (capped, free)
+    assert late_capped < 0.7 * late_free, (capped, free)
 
 
 def test_unexplained_is_the_per_pixel_rule_of_one_render():
@@ -73,3 +95,33 @@ def test_unexplained_is_the_per_pixel_rule_of_one_render():
         explained = (out.alpha > alpha) & ((out.depth - depth).abs() < EXPLAINED_DEPTH_FRAC * depth)
         assert torch.equal(got, candidates & ~explained), alpha
         assert 0 < int(got.sum()) < int(candidates.sum())   # the case is not trivial at this alpha
+
+
+def test_crowded_counts_the_gaussians_on_the_observed_surface_per_cell_as_a_naive_loop():
+    K = Intrinsics(50.0, 50.0, 19.5, 14.5, 40, 30)
+    cfg = load_config("base", ["mapping.downsample_first=1024", "mapping.max_density=1.5"])
+    mapper = Mapper(cfg.mapping, cfg.loss, K, RenderSettings())
+    factor = round(1024 * 40 * 30 / (640 * 480))        # 4 pixels per Gaussian here: grid step 2, cells 4x4
+    cell, need = 4, 1.5 * 16 / factor                   # 6 Gaussians on the surface make a cell crowded
+    depth = torch.full((30, 40), 2.0)
+    depth[:, 30:] = 0.0                                 # no depth: nothing counts there
+    g = torch.Generator().manual_seed(5)
+    n = 900
+    u = torch.rand(n, generator=g) * 44 - 2             # some project outside the image
+    v = torch.rand(n, generator=g) * 34 - 2
+    z = torch.where(torch.rand(n, generator=g) < 0.7, torch.full((n,), 2.0) + 0.05 * torch.randn(n, generator=g),
+                    torch.full((n,), 1.0))             # 30 % well in front of the surface
+    pts = torch.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], 1)
+    gmap = GaussianMap.from_points(pts, torch.full_like(pts, 0.5), torch.full((n,), 0.01), 0, 0)
+    kf = Keyframe(0, 0, torch.zeros(30, 40, 3), depth, torch.zeros(30, 40, dtype=torch.int64), torch.eye(4), 0.9)
+    got = mapper.crowded(gmap, kf)
+    counts: dict[tuple[int, int], int] = {}
+    for x, y, d in zip(u.tolist(), v.tolist(), z.tolist()):
+        pu, pv = int(np.floor(x + 0.5)), int(np.floor(y + 0.5))
+        if 0 <= pu < 40 and 0 <= pv < 30 and depth[pv, pu] > 0 and abs(d - float(depth[pv, pu])) < 0.05 * float(depth[pv, pu]):
+            counts[(pv // cell, pu // cell)] = counts.get((pv // cell, pu // cell), 0) + 1
+    want = torch.tensor([[counts.get((y // cell, x // cell), 0) >= need for x in range(40)] for y in range(30)])
+    assert torch.equal(got, want)
+    assert 0 < int(want.sum()) < want.numel()
+    off = Mapper(load_config("base").mapping, cfg.loss, K, RenderSettings())
+    assert not bool(off.crowded(gmap, kf).any())       # max_density 0: no limit

@@ -140,6 +140,40 @@ class Mapper:
         excluded = torch.tensor(sorted(excluded_ids), dtype=torch.int64)
         return (kf.depth_m > 0) & ~torch.isin(kf.id_image, excluded)
 
+    def crowded(self, gmap: GaussianMap, kf: Keyframe) -> Tensor:
+        """[H, W] bool: pixels whose cell already holds ``mapping.max_density`` times the
+        first frame's seeding density of Gaussians on the observed surface (all False when
+        the limit is 0).
+
+        Cells are squares of twice the first frame's grid step; a Gaussian counts for the
+        cell its mean projects into when its camera depth is within 5 % of the depth
+        observed there. A surface seen again from about the same distance therefore stops
+        taking new Gaussians once it is that dense in this view, however many pixels the
+        render leaves less than opaque; seen from closer (finer detail) it takes more.
+        """
+        h, w = kf.depth_m.shape
+        limit = float(self.cfg.max_density)
+        if limit <= 0 or not len(gmap):
+            return torch.zeros(h, w, dtype=torch.bool)
+        intr = self.intrinsics
+        factor = max(1, int(round(self.cfg.downsample_first * intr.width * intr.height / REFERENCE_PIXELS)))
+        cell = 2 * max(1, int(round(np.sqrt(factor))))
+        T = kf.T_w2c.to(gmap.means.dtype)
+        p = gmap.means.detach() @ T[:3, :3].T + T[:3, 3]
+        z = p[:, 2]
+        zc = z.clamp(min=1e-3)
+        u = torch.floor(intr.fx * p[:, 0] / zc + intr.cx + 0.5).long()
+        v = torch.floor(intr.fy * p[:, 1] / zc + intr.cy + 0.5).long()
+        inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u, v, z = u[inside], v[inside], z[inside]
+        obs = kf.depth_m[v, u]
+        on_surface = (obs > 0) & ((z - obs).abs() < EXPLAINED_DEPTH_FRAC * obs)
+        cols = (w + cell - 1) // cell
+        n_cells = ((h + cell - 1) // cell) * cols
+        counts = torch.bincount((v[on_surface] // cell) * cols + u[on_surface] // cell, minlength=n_cells)
+        pixel_cell = (torch.arange(h) // cell)[:, None] * cols + (torch.arange(w) // cell)[None, :]
+        return counts[pixel_cell] >= limit * cell * cell / factor
+
     def unexplained(self, gmap: GaussianMap, kf: Keyframe, candidates: Tensor) -> Tensor:
         """[H, W] bool: the ``candidates`` pixels the map does not render well yet (not
         opaque, or not at the observed depth), from one render at the keyframe's pose."""
@@ -290,7 +324,7 @@ class Mapper:
         # explained pixels whose colour is off by > 0.1 was tried: crowd 3.74 against 3.42
         # cm, synthetic walking no better; not kept.)
         keep = self.usable_pixels(kf, excluded_now | kf.excluded_ids)
-        todo = self.unexplained(gmap, kf, keep)
+        todo = self.unexplained(gmap, kf, keep) & ~self.crowded(gmap, kf)
         n_new = 0
         passes = [(todo, self.cfg.downsample_first)]
         if self.cfg.seed_explained:
