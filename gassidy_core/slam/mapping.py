@@ -109,12 +109,11 @@ class Mapper:
         candidates: Tensor  # [H, W] bool
         """
         intr = self.intrinsics
-        factor = max(1, int(round(factor * intr.width * intr.height / REFERENCE_PIXELS)))
+        factor, step = self._grid(factor)
         h, w = candidates.shape
         if not bool(candidates.any()):
             return GaussianMap.empty()
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + kf.index)
-        step = max(1, int(round(np.sqrt(factor))))
         oy, ox = (int(v) for v in torch.randint(step, (2,), generator=g))
         on_grid = torch.zeros(h, w, dtype=torch.bool)
         on_grid[oy::step, ox::step] = True
@@ -133,6 +132,13 @@ class Mapper:
         z = pts_cam[:, 2]
         scales = SEED_SIGMA_SPACING * step * z / intr.fx
         return GaussianMap.from_points(pts, colors, scales, kf.id_image.reshape(-1)[pick], keyframe_id=kf.index)
+
+    def _grid(self, factor: int) -> tuple[int, int]:
+        """(pixels per seeded Gaussian at the processing size, the seeding grid's step) of a
+        ``factor`` meant for a 640x480 frame."""
+        intr = self.intrinsics
+        pixels = max(1, int(round(factor * intr.width * intr.height / REFERENCE_PIXELS)))
+        return pixels, max(1, int(round(np.sqrt(pixels))))
 
     @staticmethod
     def usable_pixels(kf: Keyframe, excluded_ids: set[int]) -> Tensor:
@@ -155,16 +161,9 @@ class Mapper:
         limit = float(self.cfg.max_density)
         if limit <= 0 or not len(gmap):
             return torch.zeros(h, w, dtype=torch.bool)
-        intr = self.intrinsics
-        factor = max(1, int(round(self.cfg.downsample_first * intr.width * intr.height / REFERENCE_PIXELS)))
-        cell = 2 * max(1, int(round(np.sqrt(factor))))
-        T = kf.T_w2c.to(gmap.means.dtype)
-        p = gmap.means.detach() @ T[:3, :3].T + T[:3, 3]
-        z = p[:, 2]
-        zc = z.clamp(min=1e-3)
-        u = torch.floor(intr.fx * p[:, 0] / zc + intr.cx + 0.5).long()
-        v = torch.floor(intr.fy * p[:, 1] / zc + intr.cy + 0.5).long()
-        inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        factor, step = self._grid(self.cfg.downsample_first)
+        cell = 2 * step
+        u, v, z, inside = self._pixels_of_means(gmap, kf)
         u, v, z = u[inside], v[inside], z[inside]
         obs = kf.depth_m[v, u]
         on_surface = (obs > 0) & ((z - obs).abs() < EXPLAINED_DEPTH_FRAC * obs)
@@ -173,6 +172,21 @@ class Mapper:
         counts = torch.bincount((v[on_surface] // cell) * cols + u[on_surface] // cell, minlength=n_cells)
         pixel_cell = (torch.arange(h) // cell)[:, None] * cols + (torch.arange(w) // cell)[None, :]
         return counts[pixel_cell] >= limit * cell * cell / factor
+
+    def _pixels_of_means(self, gmap: GaussianMap, kf: Keyframe) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(u, v, z, inside), each [N]: the pixel each Gaussian's mean projects to (rounded),
+        its camera depth, and whether it lies in front of the keyframe's camera and in its
+        image."""
+        h, w = kf.depth_m.shape
+        intr = self.intrinsics
+        with torch.no_grad():
+            T = kf.T_w2c.to(gmap.means.dtype)
+            p = gmap.means @ T[:3, :3].T + T[:3, 3]
+            z = p[:, 2]
+            u = torch.round(intr.fx * p[:, 0] / z.clamp(min=1e-3) + intr.cx).long()
+            v = torch.round(intr.fy * p[:, 1] / z.clamp(min=1e-3) + intr.cy).long()
+        inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        return u, v, z, inside
 
     def unexplained(self, gmap: GaussianMap, kf: Keyframe, candidates: Tensor) -> Tensor:
         """[H, W] bool: the ``candidates`` pixels the map does not render well yet (not
@@ -354,7 +368,6 @@ class Mapper:
         margin = float(self.cfg.carve_margin_m)
         if margin <= 0 or not len(gmap):
             return 0
-        h, w = kf.depth_m.shape
         d = torch.where(kf.depth_m > 0, kf.depth_m, torch.zeros_like(kf.depth_m))
         # Nearest observed depth around each pixel, 0 where any pixel of the window is a hole.
         big = torch.where(d > 0, d, torch.full_like(d, float("inf")))
@@ -363,14 +376,7 @@ class Mapper:
         has_hole = torch.nn.functional.max_pool2d((d <= 0).float()[None, None], CARVE_WINDOW, stride=1,
                                                   padding=pad)[0, 0] > 0
         nearest = torch.where(has_hole | ~torch.isfinite(nearest), torch.zeros_like(nearest), nearest)
-        T = kf.T_w2c.to(gmap.means.dtype)
-        p = gmap.means @ T[:3, :3].T + T[:3, 3]
-        z = p[:, 2]
-        intr = self.intrinsics
-        front = z > 1e-3
-        u = torch.round(intr.fx * p[:, 0] / z.clamp(min=1e-3) + intr.cx).long()
-        v = torch.round(intr.fy * p[:, 1] / z.clamp(min=1e-3) + intr.cy).long()
-        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u, v, z, inside = self._pixels_of_means(gmap, kf)
         obs = torch.zeros_like(z)
         obs[inside] = nearest[v[inside], u[inside]]
         seen_through = inside & (obs > 0) & (z < obs - margin)
