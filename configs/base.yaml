@@ -78,7 +78,8 @@ mapping:
                          # opaque than this and within 5 % of its depth
   max_density: 0.0       # >= 0; keyframes seed no pixel whose cell already holds this many times the first
                          # frame's density of Gaussians on the observed surface (bounded map); 0 = no limit
-  probation_downsample: 8  # >= 1; as downsample_first, for the probation copies of excluded objects
+  probation_downsample: 0  # >= 0; as downsample_first, for the probation copies of excluded objects;
+                         # 0 = downsample_first // 4
   reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped
                          # object can be judged static and return (false: none from dynamic pixels)
   carve_margin_m: 0.15   # >= 0; on keyframes remove Gaussians the sensor sees through (in front of every

@@ -4,7 +4,6 @@ inherit_from: base.yaml
 mapping:
   downsample_first: 64
   downsample_keyframe: 256
-  probation_downsample: 16   # downsample_first / 4, as for TUM (base.yaml: 32 -> 8)
 
 # Processed at 320x240 like TUM (configs/tum.yaml says why); 0 = native 640x480.
 data:

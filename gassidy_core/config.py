@@ -439,8 +439,9 @@ class MappingConfig(_Section):
         "scene seen again and again. 0 = no limit", range=(0, None),
     )
     probation_downsample: int = _field(
-        8, "keep one in this many pixels of a 640x480 frame (scaled like downsample_first) when re-seeding "
-        "an excluded object as probation Gaussians", range=(1, None),
+        0, "keep one in this many pixels of a 640x480 frame (scaled like downsample_first) when re-seeding "
+        "an excluded object as probation Gaussians; 0 = downsample_first // 4 (four times the first frame's "
+        "density)", range=(0, None),
     )
     reseed_excluded: bool = _field(
         True, "on keyframes, re-seed excluded objects from their current pixels as probation Gaussians "
@@ -456,6 +457,11 @@ class MappingConfig(_Section):
         True, "between keyframes, remove an excluded object's probation Gaussians as soon as it is judged "
         "dynamic again (they stand where it was: ghosts); false = only on the next keyframe",
     )
+
+    @property
+    def probation_factor(self) -> int:
+        """The probation copies' downsampling factor (640x480 pixels per Gaussian) in effect."""
+        return self.probation_downsample or max(1, self.downsample_first // 4)
 
 
 @dataclass(frozen=True)

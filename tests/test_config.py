@@ -50,15 +50,18 @@ def test_bonn_inherits_and_overrides() -> None:
     cfg = load_config("bonn")
     assert cfg.mapping.downsample_first == 64
     assert cfg.mapping.downsample_keyframe == 256
-    assert cfg.mapping.probation_downsample == 16
+    assert cfg.mapping.probation_factor == 16             # follows downsample_first
 
 
 @pytest.mark.parametrize("name", ["base", "tum", "bonn", "synthetic"])
 def test_probation_copies_stay_at_four_times_the_first_frames_density(name) -> None:
     """probation_downsample replaced a hard-coded downsample_first // 4; every shipped
-    config keeps the density its results were measured with."""
+    config keeps the density its results were measured with, and by default it follows
+    downsample_first when that is changed; an explicit value wins."""
     m = load_config(name).mapping
-    assert m.probation_downsample == m.downsample_first // 4
+    assert m.probation_factor == m.downsample_first // 4
+    assert load_config(name, ["mapping.downsample_first=96"]).mapping.probation_factor == 24
+    assert load_config(name, ["mapping.probation_downsample=5"]).mapping.probation_factor == 5
 
 
 def test_bonn_everything_else_from_base() -> None:

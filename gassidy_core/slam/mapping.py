@@ -302,7 +302,7 @@ class Mapper:
             candidates = (kf.id_image == oid) & (kf.depth_m > 0)
             if not bool(candidates.any()):
                 continue
-            gmap.add(self.seed_gaussians(kf, self.cfg.probation_downsample, candidates))
+            gmap.add(self.seed_gaussians(kf, self.cfg.probation_factor, candidates))
             fitted.add(oid)
         n_new = len(gmap) - first_new
         if n_new:
