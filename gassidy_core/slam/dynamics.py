@@ -19,7 +19,7 @@ from typing import Iterable, Literal
 import numpy as np
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from gassidy_core.gaussians import BACKGROUND_ID
 
@@ -50,8 +50,21 @@ CHANGE_SCALE_FLOOR_FRAC = 1e-3
 #: deviation of ~3 % of the background scale). Without it a noiseless flow lies on a line
 #: and its degenerate covariance gives an unbounded likelihood that decides the AIC.
 REG_COVAR = 1e-3
-#: GMM restarts (k-means++ initialisations); the best fit is kept. Fixed seed ⇒ deterministic.
+#: GMM restarts (k-means++ initialisations) of the 2-component fit; the best fit is kept.
+#: Fixed seed ⇒ deterministic. One component needs none: its responsibilities are all 1
+#: whatever the initialisation, so EM's first M-step is the closed-form fit.
 _N_INIT = 3
+
+_thread_pools: ThreadpoolController | None = None
+
+
+def _pools() -> ThreadpoolController:
+    """The process's BLAS / OpenMP pools, found once: finding them costs ~5 ms, which
+    ``threadpool_limits`` paid on every call (two fits per frame)."""
+    global _thread_pools
+    if _thread_pools is None:
+        _thread_pools = ThreadpoolController()
+    return _thread_pools
 
 
 @dataclass(frozen=True)
@@ -167,7 +180,7 @@ def _fit(x: np.ndarray, n: int, seed: int) -> GaussianMixture:
         n_components=n,
         covariance_type="full",
         reg_covar=REG_COVAR,
-        n_init=_N_INIT,
+        n_init=_N_INIT if n > 1 else 1,
         # k-means++ seeding alone: sklearn's default runs a full KMeans per restart, ~20x
         # slower on a few hundred samples for the same fits here.
         init_params="k-means++",
@@ -175,7 +188,7 @@ def _fit(x: np.ndarray, n: int, seed: int) -> GaussianMixture:
     )
     # 2x2 covariances on a few hundred samples: BLAS/OpenMP threads only contend with the
     # renderer's threads (10x slower on a loaded 2-core machine), so fit single-threaded.
-    with warnings.catch_warnings(), threadpool_limits(limits=1):
+    with warnings.catch_warnings(), _pools().limit(limits=1):
         # Tight or tiny sample sets may stop at max_iter; the fit is still usable and the
         # AIC comparison decides whether it is believed.
         warnings.simplefilter("ignore", ConvergenceWarning)
