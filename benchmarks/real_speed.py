@@ -12,7 +12,8 @@ segmenter fills, else ``out/masks_crowd``), outside the timing; then each mode r
 over wall time, the mapping thread's work included (its last keyframe is waited for).
 ``stage_ms``: mean per frame of each ``timing_ms`` entry (``mapping`` runs inline, on the
 frame; ``map_wait``: the frame waited for the mapping thread; ``mapping_thread``: the
-mapping thread's own time per frame). ``max_frame_ms``: the longest frame after the
+mapping thread's own time per frame). The CPU kernel is built before the timing.
+``max_frame_ms``: the longest frame after the
 first (the map's initialisation). ``excluded``: per class, the share of its (object,
 frame) sightings that were excluded.
 """
@@ -42,6 +43,14 @@ def load_frames(path: Path, masks: Path | None, width: int, height: int, n: int,
     seg = default_segmenter(ds, masks=masks) if masks else default_segmenter(ds)
     frames = [(f, seg.segment(f) if seg is not None else []) for f in ds]
     return ds, frames
+
+
+def build_kernel() -> None:
+    """Build (or load) the compiled CPU kernel before any timing: a first build takes about
+    a minute, and torch rebuilds it when the interpreter or the build flags changed."""
+    from gassidy_core.render.cpu import available
+
+    available()
 
 
 def run_mode(ds, frames, overrides: list[str], baseline: bool) -> dict:
@@ -110,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     from app.bench.machine import cpu_model, git_info, machine_info
 
     ds, frames = load_frames(args.path, args.masks, args.width, args.height, args.frames, args.overrides)
+    build_kernel()
     print(f"# {cpu_model()}; {ds.name}, {len(frames)} frames at {args.width}x{args.height}, "
           f"overrides {args.overrides or 'none'}", flush=True)
     records = []
