@@ -162,6 +162,16 @@ class MapWorker:
             apply_prune_edits(result.gmap, later)
         return result
 
+    def wait_idle(self) -> MappingResult | None:
+        """Wait until the job being mapped (if any) is finished, without taking it: the
+        finished, untaken result (None if there is none). A benchmark timing two systems in
+        turn uses it so that one system's frames do not share the cores with the other's
+        mapping; inline, there is never a job to wait for."""
+        with self._cond:
+            while self._pending is not None and self._error is None:
+                self._cond.wait()
+            return self._done
+
     def raise_error(self) -> None:
         if self._error is not None:
             error, self._error = self._error, None
