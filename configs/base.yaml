@@ -76,10 +76,10 @@ mapping:
                          # explains them already (SPEC 5); false: only where it does not (bounded map)
   explained_alpha: 0.95  # (0, 1]; a keyframe pixel is explained (no new Gaussian) when the map renders it more
                          # opaque than this and within 5 % of its depth
-  max_density: 0.0       # >= 0; keyframes seed no pixel whose cell already holds this many times the first
+  max_density: 1.5       # >= 0; keyframes seed no pixel whose cell already holds this many times the first
                          # frame's density of Gaussians on the observed surface (bounded map); 0 = no limit
   probation_downsample: 0  # >= 0; as downsample_first, for the probation copies of excluded objects;
-                         # 0 = downsample_first // 4
+                         # 0 = downsample_first (the first frame's density)
   reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped
                          # object can be judged static and return (false: none from dynamic pixels)
   carve_margin_m: 0.15   # >= 0; on keyframes remove Gaussians the sensor sees through (in front of every

@@ -433,15 +433,18 @@ class MappingConfig(_Section):
         0.95, "a keyframe pixel is explained by the map (no new Gaussian there) when the map renders it at "
         "more than this opaque and within 5 % of its depth", range=(0, 1), closed=_LEFT_OPEN,
     )
+    # 1.5 with probation copies at the first frame's density (below): the 600-frame long run's
+    # map stops growing at ~24k Gaussians from frame 300 on (34k without), crowd 2.82 cm
+    # (2.66 without), fr1/rpy 4.97 (5.02) with half the Gaussians (README, round 6).
     max_density: float = _field(
-        0.0, "keyframes seed no pixel whose cell (twice the first frame's grid step) already holds this many "
+        1.5, "keyframes seed no pixel whose cell (twice the first frame's grid step) already holds this many "
         "times the first frame's seeding density of Gaussians on the observed surface; bounds the map on a "
         "scene seen again and again. 0 = no limit", range=(0, None),
     )
     probation_downsample: int = _field(
         0, "keep one in this many pixels of a 640x480 frame (scaled like downsample_first) when re-seeding "
-        "an excluded object as probation Gaussians; 0 = downsample_first // 4 (four times the first frame's "
-        "density)", range=(0, None),
+        "an excluded object as probation Gaussians; 0 = downsample_first (the first frame's density)",
+        range=(0, None),
     )
     reseed_excluded: bool = _field(
         True, "on keyframes, re-seed excluded objects from their current pixels as probation Gaussians "
@@ -461,7 +464,7 @@ class MappingConfig(_Section):
     @property
     def probation_factor(self) -> int:
         """The probation copies' downsampling factor (640x480 pixels per Gaussian) in effect."""
-        return self.probation_downsample or max(1, self.downsample_first // 4)
+        return self.probation_downsample or self.downsample_first
 
 
 @dataclass(frozen=True)

@@ -3,9 +3,9 @@ above ``mapping.explained_alpha`` and depth within 5 %). How far that bounds the
 depends on the threshold (issue 11, target 3): at 0.5 a room seen again and again from a
 wobbling camera adds next to nothing after the first frame; at the default 0.95 the
 first frame's fitted map leaves many pixels between the two, and keyframes keep filling
-them. ``mapping.max_density`` (off by default) stops seeding where a cell of the view
-already holds that many times the first frame's density. Each is asserted, so a change
-shows."""
+them. ``mapping.max_density`` (1.5 by default since round 6; 0 = off) stops seeding where
+a cell of the view already holds that many times the first frame's density. Each is
+asserted, so a change shows."""
 from __future__ import annotations
 
 import numpy as np
@@ -46,8 +46,8 @@ def _static_room(*sets: str) -> tuple[int, list[int], list[int]]:
 
 
 @pytest.fixture(scope="module")
-def default_room():
-    return _static_room()
+def uncapped_room():
+    return _static_room("mapping.max_density=0")
 
 
 def test_a_static_room_seen_again_barely_grows_the_map_at_explained_alpha_half():
@@ -56,19 +56,21 @@ def test_a_static_room_seen_again_barely_grows_the_map_at_explained_alpha_half()
     assert sizes[-1] < 1.25 * seeded, (seeded, added, sizes)
 
 
-def test_at_the_default_explained_alpha_keyframes_keep_filling_the_fitted_map(default_room):
-    """What the long run's growth comes from (README, long run): measured at 80x60, the
-    first keyframe adds half as many as the first frame seeded and the map ends 90 %
-    larger. If this stops holding, the default has become bounded: update the README."""
-    seeded, added, sizes = default_room
+def test_at_the_default_explained_alpha_keyframes_keep_filling_the_fitted_map(uncapped_room):
+    """What the long run's growth comes from (README, long run), without the density cap:
+    measured at 80x60, the first keyframe adds half as many as the first frame seeded and
+    the map ends 90 % larger. If this stops holding, the threshold alone bounds the map:
+    update the README."""
+    seeded, added, sizes = uncapped_room
     assert added[0] > 0.3 * seeded and sizes[-1] > 1.5 * seeded, (seeded, added, sizes)
 
 
-def test_max_density_slows_the_growth_once_the_surface_is_dense(default_room):
-    """mapping.max_density 1.5 (off by default): measured at 80x60, the last six keyframes
+def test_max_density_slows_the_growth_once_the_surface_is_dense(uncapped_room):
+    """mapping.max_density 1.5 (the default): measured at 80x60, the last six keyframes
     grow the map by 3.0 % instead of 6.3 %, and it ends 7 % smaller."""
-    _, _, free = default_room
-    _, _, capped = _static_room("mapping.max_density=1.5")
+    _, _, free = uncapped_room
+    _, _, capped = _static_room()
+    assert load_config("synthetic").mapping.max_density == 1.5
     late_free, late_capped = free[-1] - free[5], capped[-1] - capped[5]
     assert capped[-1] < 0.97 * free[-1], (capped, free)
     assert late_capped < 0.7 * late_free, (capped, free)
@@ -123,5 +125,5 @@ def test_crowded_counts_the_gaussians_on_the_observed_surface_per_cell_as_a_naiv
     want = torch.tensor([[counts.get((y // cell, x // cell), 0) >= need for x in range(40)] for y in range(30)])
     assert torch.equal(got, want)
     assert 0 < int(want.sum()) < want.numel()
-    off = Mapper(load_config("base").mapping, cfg.loss, K, RenderSettings())
+    off = Mapper(load_config("base", ["mapping.max_density=0"]).mapping, cfg.loss, K, RenderSettings())
     assert not bool(off.crowded(gmap, kf).any())       # max_density 0: no limit

@@ -50,17 +50,18 @@ def test_bonn_inherits_and_overrides() -> None:
     cfg = load_config("bonn")
     assert cfg.mapping.downsample_first == 64
     assert cfg.mapping.downsample_keyframe == 256
-    assert cfg.mapping.probation_factor == 16             # follows downsample_first
+    assert cfg.mapping.probation_factor == 64             # follows downsample_first
 
 
 @pytest.mark.parametrize("name", ["base", "tum", "bonn", "synthetic"])
-def test_probation_copies_stay_at_four_times_the_first_frames_density(name) -> None:
-    """probation_downsample replaced a hard-coded downsample_first // 4; every shipped
-    config keeps the density its results were measured with, and by default it follows
-    downsample_first when that is changed; an explicit value wins."""
+def test_probation_copies_are_seeded_at_the_first_frames_density(name) -> None:
+    """probation_downsample 0 (every shipped config) seeds the probation copies at the
+    first frame's density and follows downsample_first when that is changed (at four
+    times it, until round 6, a walker's copies were a sixth of the long run's map); an
+    explicit value wins."""
     m = load_config(name).mapping
-    assert m.probation_factor == m.downsample_first // 4
-    assert load_config(name, ["mapping.downsample_first=96"]).mapping.probation_factor == 24
+    assert m.probation_downsample == 0 and m.probation_factor == m.downsample_first
+    assert load_config(name, ["mapping.downsample_first=96"]).mapping.probation_factor == 96
     assert load_config(name, ["mapping.probation_downsample=5"]).mapping.probation_factor == 5
 
 
