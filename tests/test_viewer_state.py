@@ -635,26 +635,6 @@ def test_a_frame_position_out_of_range_shows_the_nearest_processed_frame(live_ru
     viewer.set_follow(True)
 
 
-@pytest.mark.parametrize("user_env, expected", [({}, "PASSIVE"), ({"OMP_WAIT_POLICY": "ACTIVE"}, "ACTIVE"),
-                                                ({"GOMP_SPINCOUNT": "1000"}, None)])
-def test_the_viewer_makes_openmp_wait_passively_unless_told_otherwise(user_env, expected):
-    """The browser shares the machine: gassidy-viewer asks OpenMP to sleep at barriers
-    (before torch loads it), unless the user chose a policy; too late once torch is in."""
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
-    root = Path(__file__).resolve().parents[1]
-
-    def policy_after(code: str, extra: dict) -> str:
-        return subprocess.run([sys.executable, "-c", code + "; print(os.environ.get('OMP_WAIT_POLICY'))"],
-                              env={**env, **extra}, capture_output=True, text=True, check=True, cwd=root).stdout.strip()
-
-    assert policy_after("import os, app.viewer.cli as c; c._passive_openmp(); import torch", user_env) == str(expected)
-    # torch (and its OpenMP) already loaded: setting it now would change nothing, so it is left alone
-    assert policy_after("import os, torch, app.viewer.cli as c; c._passive_openmp()", {}) == "None"
-
-
 def test_status_shows_tracking_and_mapping_rates():
     history = RunHistory()
     pose = np.eye(4)

@@ -77,24 +77,7 @@ def build_viewer(args: argparse.Namespace):
     return LiveViewer(session, inbox, history, host=args.host, port=args.port, map_interval_s=args.map_interval)
 
 
-#: The viewer's browser runs on this machine (the server binds 127.0.0.1 by default), and
-#: its software WebGL is busy whenever a tab is open: OpenMP threads that spin at barriers
-#: then take the cores the tab needs and the tab theirs. Measured (benchmarks/
-#: viewer_overhead.py --client, 2 cores): with a tab open 0.18 fps spinning (libgomp's
-#: default), 0.47 fps with passive waiting; without a tab 0.70 and 0.54. Set before torch
-#: loads its OpenMP runtime; a policy or spin count in the environment wins.
-WAIT_POLICY = "PASSIVE"
-
-
-def _passive_openmp() -> None:
-    import os
-
-    if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ and "torch" not in sys.modules:
-        os.environ["OMP_WAIT_POLICY"] = WAIT_POLICY
-
-
 def main(argv: list[str] | None = None) -> int:
-    _passive_openmp()
     from gassidy_core.errors import GassidyError
 
     args = build_parser().parse_args(argv)
