@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import time
@@ -35,13 +34,12 @@ from pathlib import Path
 import numpy as np
 
 
-def machine() -> dict:
-    import torch
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from app.bench.machine import cpu_model
-
-    return {"cpu": cpu_model(), "cores": len(os.sched_getaffinity(0)), "torch": torch.__version__}
+def report(record: dict, path: str | None) -> None:
+    """Print the record and write it to ``path`` (if given) as JSON."""
+    print(json.dumps(record, indent=1))
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(record, indent=1) + "\n")
 
 
 def interleaved(frames, cfg, window: int) -> tuple[dict, dict]:
@@ -112,6 +110,7 @@ def main() -> int:
     p.add_argument("--json", default=None)
     args = p.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from app.bench.machine import machine_info
     from gassidy_core.config import load_config
     from gassidy_core.data.synthetic import generate_sequence
     from gassidy_core.eval.trajectory import Trajectory, compute_ate
@@ -124,11 +123,8 @@ def main() -> int:
     if args.interleaved:
         record, _ = interleaved(seq.frames, cfg, args.window)
         record.update({"command": " ".join(sys.argv), "size": f"{args.width}x{args.height}",
-                       "overrides": args.overrides, "machine": machine()})
-        print(json.dumps(record, indent=1))
-        if args.json:
-            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.json).write_text(json.dumps(record, indent=1) + "\n")
+                       "overrides": args.overrides, "machine": machine_info()})
+        report(record, args.json)
         return 0
     system = SlamSystem(cfg, seq.frames[0].intrinsics)
     totals, gaussians, keyframes = [], [], []
@@ -148,7 +144,7 @@ def main() -> int:
     window = min(100, len(totals) // 2)
     early, late = totals[1:1 + window], totals[-window:]
     record = {
-        "machine": machine(),
+        "machine": machine_info(),
         "command": " ".join(sys.argv), "frames": len(totals), "size": f"{args.width}x{args.height}",
         "overrides": args.overrides, "fps": round(len(totals) / wall, 3),
         "early_ms": round(statistics.fmean(early), 1), "late_ms": round(statistics.fmean(late), 1),
@@ -157,10 +153,7 @@ def main() -> int:
         "gaussians_at": {str(i + 1): gaussians[i] for i in range(99, len(gaussians), 100)},
         "ate_rmse_cm": round(ate.rmse_cm, 3), "keyframes": system.n_keyframes,
     }
-    print(json.dumps(record, indent=1))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(record, indent=1) + "\n")
+    report(record, args.json)
     return 0
 
 
