@@ -62,6 +62,8 @@ def interleaved(frames, cfg, window: int) -> tuple[dict, dict]:
     early.process(frames[0], frames[0].extras["instances"])
     times = {"early": [], "late": []}
     gaussians = {"early": [], "late": []}
+    stages = {"early": {}, "late": {}}       # stage -> summed ms over the window
+    fine_iters = {"early": [], "late": []}
     keyframes = {"early": 0, "late": 0}
     mapping_ms = {"early": 0.0, "late": 0.0}
     systems = {"early": early, "late": late}
@@ -75,6 +77,10 @@ def interleaved(frames, cfg, window: int) -> tuple[dict, dict]:
             f = frames[index]
             ev = system.process(f, f.extras["instances"])
             times[name].append(ev.timing_ms["total"])
+            for stage, ms in ev.timing_ms.items():
+                if stage != "total":
+                    stages[name][stage] = stages[name].get(stage, 0.0) + ms
+            fine_iters[name].append(ev.iterations[1])
             gaussians[name].append(ev.n_gaussians)
             keyframes[name] += int(ev.keyframe)
         if (k + 1) % 25 == 0:
@@ -91,6 +97,8 @@ def interleaved(frames, cfg, window: int) -> tuple[dict, dict]:
         rec[f"{name}_mapping_thread_ms"] = round(mapping_ms[name] / window, 1)
         rec[f"{name}_keyframes"] = keyframes[name]
         rec[f"{name}_gaussians"] = [min(gaussians[name]), max(gaussians[name])]
+        rec[f"{name}_stages_ms"] = {k: round(v / window, 1) for k, v in sorted(stages[name].items())}
+        rec[f"{name}_fine_iterations"] = round(statistics.fmean(fine_iters[name]), 1)
     rec["late_over_early"] = round(rec["late_ms"] / rec["early_ms"], 3)
     rec["late_over_early_work"] = round((rec["late_ms"] + rec["late_mapping_thread_ms"])
                                         / (rec["early_ms"] + rec["early_mapping_thread_ms"]), 3)

@@ -608,3 +608,51 @@ def test_uncovered_share_leaves_out_excluded_objects() -> None:
     assert uncovered_share(alpha, depth, ids, set()) == pytest.approx(12 / 23)
     assert uncovered_share(alpha, depth, ids, {5}) == pytest.approx(4 / 15)
     assert uncovered_share(alpha, depth[:2], ids, set()) == 0.0
+
+
+def test_masked_loss_compiled_path_matches_naive_value_and_gradient(monkeypatch) -> None:
+    """float32 on the CPU takes the compiled segment sums (the mapping loss at every
+    iteration); its value and gradients equal the float64 formula's, and the PyTorch path's."""
+    from gassidy_core.render.cpu import available
+    from gassidy_core.slam import losses
+
+    if not available():
+        pytest.skip("the compiled CPU kernels cannot be built here (no C++ compiler)")
+    rr64, rd64, rgb64, depth64 = _images(seed=9)
+    ids = torch.zeros(H, W, dtype=torch.int64)
+    ids[1:7, 3:9] = 4
+    ids[9:, 2:] = 6
+    calls = []
+    real = losses._SegmentSums.forward
+    monkeypatch.setattr(losses._SegmentSums, "forward", staticmethod(lambda *a: calls.append(1) or real(*a)))
+
+    def run(dtype, exclude):
+        a = rr64.to(dtype).clone().requires_grad_()
+        b = rd64.to(dtype).clone().requires_grad_()
+        out = masked_loss(a, b, rgb64.to(dtype), depth64.to(dtype), 0.9, ids, exclude_ids=exclude)
+        out.backward()
+        return out.double(), a.grad.double(), b.grad.double()
+
+    for exclude in ([4], [4, 6], []):
+        n = len(calls)
+        fast = run(torch.float32, exclude)
+        assert len(calls) == n + 1, "the compiled path was not taken for float32 images"
+        want = run(torch.float64, exclude)   # float64: the PyTorch formula
+        for x, y in zip(fast, want):
+            torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-7)
+        keep = ~torch.isin(ids, torch.tensor(exclude, dtype=ids.dtype))
+        torch.testing.assert_close(fast[0], _naive_loss(rr64, rd64, rgb64, depth64, keep, 0.9), rtol=1e-5, atol=1e-7)
+        assert fast[1][~keep].abs().sum() == 0 and fast[1][keep].abs().sum() > 0   # excluded pixels get no gradient
+    monkeypatch.setattr(losses, "USE_COMPILED_SUMS", False)
+    n = len(calls)
+    torch_path = run(torch.float32, [4])
+    assert len(calls) == n
+    for x, y in zip(run(torch.float64, [4]), torch_path):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-7)
+    # A keyframe whose every pixel is excluded adds nothing, still attached to the graph.
+    monkeypatch.setattr(losses, "USE_COMPILED_SUMS", True)
+    a = rr64.float().clone().requires_grad_()
+    full = masked_loss(a, rd64.float(), rgb64.float(), depth64.float(), 0.9, torch.full((H, W), 4), exclude_ids={4})
+    assert full.item() == 0.0
+    full.backward()
+    assert torch.equal(a.grad, torch.zeros_like(a))

@@ -340,8 +340,8 @@ def masked_loss(
     """
     h, w = _check_images(rendered_rgb, rendered_depth, rgb, depth)
     lam = _check_lambda(lam)
-    terms = _pixel_terms(rendered_rgb, rendered_depth, rgb, depth)  # [HW, 4]
     excluded = sorted({int(i) for i in exclude_ids})
+    keep = None   # [H*W] bool, None = every pixel
     if id_image is not None and excluded:
         if id_image.dtype.is_floating_point or id_image.dtype == torch.bool or tuple(id_image.shape) != (h, w):
             raise ValueError(
@@ -349,11 +349,17 @@ def masked_loss(
             )
         bad = torch.as_tensor(excluded, dtype=id_image.dtype, device=id_image.device)
         keep = ~torch.isin(id_image.reshape(-1), bad)
-        sums = keep.to(terms.dtype) @ terms
+    if _use_compiled(rendered_rgb, rendered_depth, rgb, depth):
+        # One compiled pass over the pixels (set 0 = kept, 1 = excluded, dropped): at 640x480
+        # the PyTorch terms below and their autograd nodes cost about a third of a mapping
+        # iteration.
+        slots = torch.zeros(h * w, dtype=torch.int64) if keep is None else (~keep).to(torch.int64)
+        sums = _SegmentSums.apply(rendered_rgb, rendered_depth, rgb, depth, slots, 1)[0].to(rendered_depth.dtype)
     else:
-        sums = terms.sum(dim=0)
+        terms = _pixel_terms(rendered_rgb, rendered_depth, rgb, depth)  # [HW, 4]
+        sums = terms.sum(dim=0) if keep is None else keep.to(terms.dtype) @ terms
     if float(sums[3].detach()) == 0:
-        return terms.sum() * 0.0
+        return sums.sum() * 0.0
     return combine_set_sums(sums[None], lam)[0]
 
 

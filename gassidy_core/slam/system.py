@@ -188,7 +188,7 @@ class SlamSystem:
         """OpenMP threads of the tracking thread for the next frame (:mod:`.threads`): the
         cores the machine leaves free, less the mapping thread's while it maps. Tracking's
         result does not depend on it (the kernel's pose gradient is summed in fixed chunks,
-        the loss sums are serial; tested), so this follows the load in every mode."""
+        the loss sums too; tested), so this follows the load in every mode."""
         if self.cfg.slam.threads > 0:
             return self.cfg.slam.threads
         reserved = self._mapper_team() if self.map_worker.threaded and self.map_worker.running else 0

@@ -53,6 +53,12 @@ constexpr float ALPHA_MIN = 1.0f / 255.0f;
 constexpr float ALPHA_MAX = 0.99f;
 constexpr float T_MIN = 1e-4f;
 constexpr float POWER_MIN = -30.0f;
+// A tile's list is in depth order, so the composite reads the projected records at random
+// addresses; from ~20k Gaussians the table (64 B each) outgrows L2 and each entry waited on
+// memory. Prefetching the record this many entries ahead: one tracking iteration on the
+// synthetic long run's map at frame 450 (24k Gaussians, 160x120) 11.0 -> 10.0 ms, on crowd
+// frame 140 (12.9k) 7.7 -> 7.1 ms (AMD EPYC, 2 threads; the same render bit for bit).
+constexpr int PREFETCH = 8;
 constexpr int64_t VIEW_CHUNK = 1024;  // Gaussians per partial sum of the pose gradient
 
 // Per-Gaussian projected record (floats), shared by forward and backward.
@@ -502,6 +508,7 @@ std::vector<torch::Tensor> forward(torch::Tensor means, torch::Tensor quats, tor
     }
     const int start = TO[tile], end = TO[tile + 1];
     for (int e = start; e < end && n_alive > 0; ++e) {
+      if (e + PREFETCH < end) __builtin_prefetch(PJ + (int64_t)IG[e + PREFETCH] * P_STRIDE);
       const float* P = PJ + (int64_t)IG[e] * P_STRIDE;
       int r0, r1;
       if (!reachable_rows(P, y0, r0, r1)) continue;
@@ -616,6 +623,7 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
       }
     }
     for (int e = start + max_last - 1; e >= start; --e) {
+      if (e - PREFETCH >= start) __builtin_prefetch(PJ + (int64_t)IG[e - PREFETCH] * P_STRIDE);
       const float* P = PJ + (int64_t)IG[e] * P_STRIDE;
       int r0, r1;
       if (!reachable_rows(P, y0, r0, r1)) continue;

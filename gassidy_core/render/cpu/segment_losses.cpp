@@ -17,6 +17,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <algorithm>
 #include <vector>
 
 namespace {
@@ -49,25 +50,42 @@ inline void add_pixel(double* row, const float* rendered_rgb, const float* rgb, 
   row[3] += 1.0;
 }
 
-// Calls f(p, s) for every pixel p whose set s = slots[p] is one of the n_slots (the rest,
-// slots[p] == n_slots, belong to no set).
+constexpr int64_t CHUNK = 2048;  // pixels per partial sum
+
+int n_threads() { return std::max(1, at::get_num_threads()); }
+
+// Calls f(p, s, chunk) for every pixel p whose set s = slots[p] is one of the n_slots (the
+// rest, slots[p] == n_slots, belong to no set), the pixels of each chunk of CHUNK in order
+// on one thread, the chunks in parallel.
 template <typename F>
 inline void for_each_set_pixel(const torch::Tensor& slots, int64_t n_slots, F&& f) {
   const int64_t n = slots.numel();
   const int64_t* sl = slots.data_ptr<int64_t>();
-  for (int64_t p = 0; p < n; ++p) {
-    const int64_t s = sl[p];
-    if (s >= 0 && s < n_slots) f(p, s);
+  const int64_t n_chunks = (n + CHUNK - 1) / CHUNK;
+#pragma omp parallel for schedule(static) num_threads(n_threads())
+  for (int64_t c = 0; c < n_chunks; ++c) {
+    const int64_t end = std::min(n, (c + 1) * CHUNK);
+    for (int64_t p = c * CHUNK; p < end; ++p) {
+      const int64_t s = sl[p];
+      if (s >= 0 && s < n_slots) f(p, s, c);
+    }
   }
 }
 
-// sums [n_slots, 4] float64 of add(row of set s, p) over the set pixels.
+int64_t n_chunks_of(const torch::Tensor& slots) { return std::max<int64_t>(1, (slots.numel() + CHUNK - 1) / CHUNK); }
+
+// sums [n_slots, 4] float64 of add(row of set s, p) over the set pixels: one partial sum per
+// chunk of pixels, then the chunks in order, so the result does not depend on the thread
+// count (the tracker's pose must not).
 template <typename F>
 torch::Tensor set_sums(const torch::Tensor& slots, int64_t n_slots, F&& add) {
-  std::vector<double> acc(static_cast<size_t>(n_slots) * 4, 0.0);
-  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s) { add(acc.data() + 4 * s, p); });
-  auto out = torch::empty({n_slots, 4}, torch::kFloat64);
-  std::copy(acc.begin(), acc.end(), out.data_ptr<double>());
+  const int64_t n_chunks = n_chunks_of(slots), width = n_slots * 4;
+  std::vector<double> part(static_cast<size_t>(n_chunks * width), 0.0);
+  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s, int64_t c) { add(part.data() + c * width + 4 * s, p); });
+  auto out = torch::zeros({n_slots, 4}, torch::kFloat64);
+  double* o = out.data_ptr<double>();
+  for (int64_t c = 0; c < n_chunks; ++c)
+    for (int64_t k = 0; k < width; ++k) o[k] += part[c * width + k];
   return out;
 }
 
@@ -104,7 +122,7 @@ std::vector<torch::Tensor> segment_sums_backward(torch::Tensor grad_sums, torch:
   const float* dr = depth_r.data_ptr<float>();
   const float* ro = rgb.data_ptr<float>();
   const float* dob = depth.data_ptr<float>();
-  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s) {
+  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s, int64_t) {
     const float g_pho = static_cast<float>(gs[4 * s] / 3.0);
     const float g_geo = static_cast<float>(gs[4 * s + 1]);
     for (int c = 0; c < 3; ++c) gr[3 * p + c] = g_pho * sgn(rr[3 * p + c] - ro[3 * p + c]);
@@ -189,15 +207,16 @@ std::vector<torch::Tensor> pose_terms_backward(torch::Tensor grad_sums, torch::T
   const float* ro = rgb.data_ptr<float>();
   const float* dob = depth.data_ptr<float>();
   const float fgain = (float)gain;
-  double g_log_gain = 0.0, g_bias = 0.0;
-  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s) {
+  // d/d(log gain) and d/d bias: one partial sum per chunk of pixels, then the chunks in order.
+  std::vector<double> expo(static_cast<size_t>(2 * n_chunks_of(slots)), 0.0);
+  for_each_set_pixel(slots, n_slots, [&](int64_t p, int64_t s, int64_t chunk) {
     const PosePixel px = pose_pixel(C, DA, A, dob, p, fgain, (float)bias, (float)alpha_min, (float)covered);
     const float g_pho = static_cast<float>(gs[4 * s] / 3.0);
     for (int c = 0; c < 3; ++c) {
       const float g_col = g_pho * sgn(px.col[c] - ro[3 * p + c]);  // d/d(corrected colour)
       gc[3 * p + c] = g_col * fgain;
-      g_log_gain += (double)g_col * fgain * C[3 * p + c];
-      g_bias += g_col;
+      expo[2 * chunk] += (double)g_col * fgain * C[3 * p + c];
+      expo[2 * chunk + 1] += g_col;
     }
     if (px.valid && A[p] > alpha_min) {
       const float g_d = static_cast<float>(gs[4 * s + 1]) * sgn(px.d_r - dob[p]);
@@ -205,6 +224,8 @@ std::vector<torch::Tensor> pose_terms_backward(torch::Tensor grad_sums, torch::T
       ga[p] = -g_d * px.d_r / A[p];
     }
   });
+  double g_log_gain = 0.0, g_bias = 0.0;
+  for (size_t c = 0; c < expo.size(); c += 2) { g_log_gain += expo[c]; g_bias += expo[c + 1]; }
   auto grad_exposure = torch::tensor({g_log_gain, g_bias}, torch::kFloat64);
   return {grad_color, grad_depth, grad_alpha, grad_exposure};
 }
