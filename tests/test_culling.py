@@ -11,7 +11,7 @@ from gassidy_core.config import load_config
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_exp
 from gassidy_core.render import RenderSettings, render, render_map
-from gassidy_core.render.culling import ViewSubset, in_view
+from gassidy_core.render.culling import ViewSubset, in_view, reaches_boxes
 from gassidy_core.slam.mapping import Keyframe, Mapper
 
 K = Intrinsics(fx=60.0, fy=60.0, cx=39.5, cy=29.5, width=80, height=60)
@@ -75,3 +75,62 @@ def test_mapping_fits_the_window_s_gaussians_and_leaves_the_rest_alone():
     alone = before.select(seen)
     mapper._optimise_all(alone, [kf], 5, set(), torch.Generator().manual_seed(0), None, None)
     assert torch.equal(alone.colors, gmap.colors[seen]) and torch.equal(alone.means, gmap.means[seen])
+
+
+BOXES = [(4, 6, 21, 25), (47, 33, 71, 52)]   # (x0, y0, x1, y1), inclusive pixel indices
+
+
+def _in_boxes(shape) -> torch.Tensor:
+    inside = torch.zeros(shape, dtype=torch.bool)
+    for x0, y0, x1, y1 in BOXES:
+        inside[y0:y1 + 1, x0:x1 + 1] = True
+    return inside
+
+
+def test_gaussians_kept_out_of_the_boxes_draw_nothing_in_them():
+    gmap = scattered_map(seed=4)
+    T = torch.eye(4)
+    keep = reaches_boxes(gmap.means, gmap.log_scales, T, K, BOXES)
+    seen = in_view(gmap.means, gmap.log_scales, T, K, rotation_rad=0.0, translation_m=0.0)
+    assert 0.05 < float(keep[seen].float().mean()) < 0.8   # of those in view, some are kept and many are not
+    inside = _in_boxes((K.height, K.width))
+    dropped = render_map(gmap.select(~keep), T, K)
+    assert float(dropped.alpha[inside].max()) == 0.0
+    assert float(dropped.alpha[~inside].max()) > 0.5      # ... while they do draw elsewhere
+    whole = render_map(gmap, T, K)
+    part = render_map(gmap.select(keep), T, K)
+    assert torch.equal(whole.color[inside], part.color[inside]) and torch.equal(whole.depth[inside], part.depth[inside])
+
+
+def test_the_probation_fit_on_the_boxes_is_the_fit_on_the_whole_view(monkeypatch):
+    """The probation fit renders only what can draw in the objects' boxes: the same
+    Gaussians to the last bit as when it renders every one in view, on fewer of them."""
+    import gassidy_core.slam.mapping as mapping
+
+    gmap = scattered_map(seed=5)
+    T = torch.eye(4)
+    target = render_map(gmap, T, K)
+    ids = torch.zeros(K.height, K.width, dtype=torch.int64)
+    for k, (x0, y0, x1, y1) in enumerate(BOXES):
+        ids[y0:y1 + 1, x0:x1 + 1] = 5 + k
+    rgb = (target.color.detach() * 0.6 + 0.2).clamp(0, 1)
+    depth = torch.where(target.alpha.detach() > 0.5, target.depth.detach(), torch.zeros_like(target.depth))
+    kf = Keyframe(1, 3, rgb, depth, ids, T, 0.9)
+    cfg = load_config("base")
+    assert cfg.mapping.scale_reg > 0                       # the regulariser's average is part of the test
+    sizes: list[int] = []
+    real = mapping.render_map
+    monkeypatch.setattr(mapping, "render_map", lambda g, *a, **k: sizes.append(len(g)) or real(g, *a, **k))
+    maps = {}
+    for boxes in (False, True):
+        monkeypatch.setattr(mapping, "PROBATION_BOXES", boxes)
+        sizes.clear()
+        g = gmap.clone()
+        n_new = Mapper(cfg.mapping, cfg.loss, K, RenderSettings())._seed_probation(g, kf, {5, 6})
+        assert n_new > 0 and len(g) == len(gmap) + n_new
+        maps[boxes] = (g, max(sizes))
+    (whole, n_whole), (boxed, n_boxed) = maps[False], maps[True]
+    assert n_boxed < 0.9 * n_whole                         # the fit rendered fewer Gaussians ...
+    for name, t in whole.parameters().items():             # ... and gave the same map
+        assert torch.equal(t, getattr(boxed, name)), name
+    assert not torch.equal(whole.colors[len(gmap):], whole.colors[len(gmap):].mean(0).expand(n_new, 3))

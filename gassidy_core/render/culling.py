@@ -50,6 +50,40 @@ def in_view(means: Tensor, log_scales: Tensor, viewmat: Tensor, intrinsics: Intr
         return near | inside
 
 
+def reaches_boxes(means: Tensor, log_scales: Tensor, viewmat: Tensor, intrinsics: Intrinsics,
+                  boxes: list[tuple[int, int, int, int]], margin_px: float = 2.0) -> Tensor:
+    """[N] bool: may this Gaussian draw on a pixel of one of ``boxes`` (``(x0, y0, x1, y1)``,
+    inclusive pixel indices) of the image seen from ``viewmat``? A Gaussian that cannot
+    draws nothing there, so a render of the kept ones equals a render of all of them on
+    those pixels, bit for bit (each pixel composites the Gaussians that reach it, in depth
+    order, and the order of the kept ones is unchanged).
+
+    Conservative by construction: every point of the alpha >= 1/255 ball (radius ``SIGMAS``
+    largest axes ``r`` around the camera-frame mean ``p``) projects within
+    ``fx * r * (1 + |p_x| / p_z) / (p_z - r)`` pixels of the mean's projection
+    horizontally (and likewise vertically), which also bounds the linearised 2D footprint
+    the rasteriser draws; ``margin_px`` covers its 2D dilation. A ball that reaches the
+    camera plane is always kept."""
+    with torch.no_grad():
+        V = viewmat.detach().to(means.dtype)
+        p = means.detach() @ V[:3, :3].T + V[:3, 3]
+        r = SIGMAS * log_scales.detach().amax(1).exp()
+        z = p[:, 2]
+        z_min = z - r
+        close = z_min <= 1e-3
+        zs = z.clamp_min(1e-3)
+        zm = z_min.clamp_min(1e-3)
+        k = intrinsics
+        u = k.fx * p[:, 0] / zs + k.cx
+        v = k.fy * p[:, 1] / zs + k.cy
+        ru = k.fx * r * (1.0 + p[:, 0].abs() / zs) / zm + margin_px
+        rv = k.fy * r * (1.0 + p[:, 1].abs() / zs) / zm + margin_px
+        keep = close.clone()
+        for x0, y0, x1, y1 in boxes:
+            keep |= (u + ru >= x0) & (u - ru <= x1) & (v + rv >= y0) & (v - rv <= y1)
+        return keep
+
+
 class ViewSubset:
     """The Gaussians of a map that :func:`in_view` keeps from ``viewmat``, as detached
     tensors ready to render, with the way back to the whole map's indices."""

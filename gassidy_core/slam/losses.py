@@ -363,10 +363,13 @@ def masked_loss(
     return combine_set_sums(sums[None], lam)[0]
 
 
-def isotropic_scale_regulariser(log_scales: Tensor) -> Tensor:
+def isotropic_scale_regulariser(log_scales: Tensor, count: int | None = None) -> Tensor:
     """MonoGS's isotropy term: mean over Gaussians and axes of |s - mean(s)|, s = exp(log_scales).
 
     log_scales: Tensor  # [N, 3] log-metres
+    count               # average as over this many Gaussians (default N): a fit on a subset
+                        # of a map's rows whose other rows are frozen keeps the whole set's
+                        # gradient on its rows
     returns: Tensor     # [] scalar, metres; 0 for an empty map. The caller applies the weight
                         # (MonoGS uses 10). It keeps splats round, which stops needle-like
                         # Gaussians that fit the training views and smear in novel ones.
@@ -376,7 +379,8 @@ def isotropic_scale_regulariser(log_scales: Tensor) -> Tensor:
     if log_scales.shape[0] == 0:
         return log_scales.sum() * 0.0
     s = log_scales.exp()
-    return (s - s.mean(dim=1, keepdim=True)).abs().mean()
+    dev = (s - s.mean(dim=1, keepdim=True)).abs()
+    return dev.mean() if count is None else dev.sum() / (3 * int(count))
 
 
 def apply_exposure(color: Tensor, a: Tensor | float, b: Tensor | float) -> Tensor:

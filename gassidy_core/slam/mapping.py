@@ -36,7 +36,7 @@ from gassidy_core.config import LossConfig, MappingConfig
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import backproject_depth, se3_inverse
 from gassidy_core.render import RenderSettings, render, render_map
-from gassidy_core.render.culling import ViewSubset, in_view
+from gassidy_core.render.culling import ViewSubset, in_view, reaches_boxes
 from gassidy_core.slam.losses import apply_exposure, isotropic_scale_regulariser, masked_loss
 from gassidy_core.slam.threads import set_thread_team
 
@@ -54,6 +54,10 @@ EXPLAINED_DEPTH_FRAC = 0.05
 # Mapping's poses are fixed, so its view culling needs a margin only for the means' drift
 # during a fit (lr_means 1e-4 x 40 iterations is millimetres): 2 cm and no rotation.
 MAP_VIEW_TRANSLATION_M = 0.02
+#: The probation fit renders only the Gaussians that can draw in the fitted objects' pixel
+#: boxes (the same fit, bit for bit); set False to render every one in view (the tests
+#: compare the two).
+PROBATION_BOXES = True
 
 
 @dataclass
@@ -203,7 +207,8 @@ class Mapper:
     # ------------------------------------------------------------------ optimisation
 
     def _optimise(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
-                  rng: torch.Generator, only_ids: set[int] | None = None, trainable: Tensor | None = None) -> float:
+                  rng: torch.Generator, only_ids: set[int] | None = None, trainable: Tensor | None = None,
+                  boxes: list[tuple[int, int, int, int]] | None = None) -> float:
         """Adam on ``keyframes`` (the newest every other iteration) over the Gaussians that
         can reach one of their views (:func:`~gassidy_core.render.culling.in_view`); the
         rest of the map would draw nothing there and keeps its state, so the cost follows
@@ -212,6 +217,9 @@ class Mapper:
         trainable: Tensor  # [N] bool: the only Gaussians that get updates (None = all)
         only_ids           # fit only the pixels of these objects (probation fit) instead of
                            # all pixels but the excluded objects'
+        boxes              # with only_ids and trainable: the pixel boxes of those objects in the
+                           # one keyframe; the frozen Gaussians that cannot draw in them are left
+                           # out of the renders (the same fit, bit for bit, on a smaller map)
         """
         if iters == 0 or len(gmap) == 0:
             return float("nan")
@@ -219,20 +227,31 @@ class Mapper:
         for kf in keyframes:
             seen |= in_view(gmap.means, gmap.log_scales, kf.T_w2c, self.intrinsics, rotation_rad=0.0,
                             translation_m=MAP_VIEW_TRANSLATION_M)
+        n_seen = int(seen.sum())   # the regulariser averages over these (frozen rows add constants)
+        dropped = None
+        if boxes is not None and trainable is not None and len(keyframes) == 1:
+            reach = reaches_boxes(gmap.means, gmap.log_scales, keyframes[0].T_w2c, self.intrinsics, boxes) | trainable
+            dropped = seen & ~reach
+            seen &= reach
         if not bool(seen.all()):
             index = seen.nonzero().squeeze(1)
             part = gmap.select(seen)
             loss = self._optimise_all(part, keyframes, iters, excluded_now, rng, only_ids,
-                                      None if trainable is None else trainable[index])
+                                      None if trainable is None else trainable[index], n_seen)
             with torch.no_grad():
                 for name, t in gmap.parameters().items():
                     t.index_copy_(0, index, getattr(part, name))
+                if dropped is not None and bool(dropped.any()):
+                    # As if they had been in the fit: its end renormalises every quaternion.
+                    gmap.quats[dropped] = torch.nn.functional.normalize(gmap.quats[dropped], dim=1)
             return loss
-        return self._optimise_all(gmap, keyframes, iters, excluded_now, rng, only_ids, trainable)
+        return self._optimise_all(gmap, keyframes, iters, excluded_now, rng, only_ids, trainable, n_seen)
 
     def _optimise_all(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
-                      rng: torch.Generator, only_ids: set[int] | None, trainable: Tensor | None) -> float:
-        """:meth:`_optimise` on every Gaussian of ``gmap``."""
+                      rng: torch.Generator, only_ids: set[int] | None, trainable: Tensor | None,
+                      reg_count: int | None = None) -> float:
+        """:meth:`_optimise` on every Gaussian of ``gmap`` (the regulariser averaged as over
+        ``reg_count`` Gaussians, default all of them)."""
         frozen = None if trainable is None else ~trainable
         if len(gmap) == 0:
             return float("nan")
@@ -267,7 +286,7 @@ class Mapper:
             else:
                 ids, excl = kf.id_image, excluded_now | kf.excluded_ids
             loss = masked_loss(color, out.depth, kf.rgb, kf.depth_m, kf.lam, ids, exclude_ids=excl)
-            loss = loss + c.scale_reg * isotropic_scale_regulariser(gmap.log_scales)
+            loss = loss + c.scale_reg * isotropic_scale_regulariser(gmap.log_scales, reg_count)
             if not torch.isfinite(loss):
                 break  # keep the last finite state; the next keyframe tries again
             optim.zero_grad(set_to_none=True)
@@ -298,18 +317,22 @@ class Mapper:
         """
         first_new = len(gmap)
         fitted: set[int] = set()
+        boxes: list[tuple[int, int, int, int]] = []   # each fitted object's pixel box
         for oid in sorted(excluded_now):
             candidates = (kf.id_image == oid) & (kf.depth_m > 0)
             if not bool(candidates.any()):
                 continue
             gmap.add(self.seed_gaussians(kf, self.cfg.probation_factor, candidates))
             fitted.add(oid)
+            ys, xs = (kf.id_image == oid).nonzero(as_tuple=True)
+            boxes.append((int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())))
         n_new = len(gmap) - first_new
         if n_new:
             trainable = torch.zeros(len(gmap), dtype=torch.bool)
             trainable[first_new:] = True
             rng = torch.Generator().manual_seed(self.seed * 104729 + kf.index * 31)
-            self._optimise(gmap, [kf], self.cfg.iters, set(), rng, only_ids=fitted, trainable=trainable)
+            self._optimise(gmap, [kf], self.cfg.iters, set(), rng, only_ids=fitted, trainable=trainable,
+                           boxes=boxes if PROBATION_BOXES else None)
         return n_new
 
     # ------------------------------------------------------------------ entry points
