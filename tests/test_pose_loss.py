@@ -100,6 +100,28 @@ def test_fused_loss_and_gradient_match_the_autograd_path(scene, exposure):
     assert torch.allclose(out_f.depth, out_a.depth) and torch.allclose(out_f.color, out_a.color)
 
 
+@pytest.mark.skipif(not cpu_available(), reason="the compiled CPU rasterizer could not be built here")
+def test_an_evaluation_without_counts_is_the_same_and_its_output_still_counts(scene):
+    """The coarse phase's iterations skip the per-Gaussian pixel counts; the losses and the
+    gradient are those of a counting render, and the phase's output counts all the same."""
+    gmap, tf, T = scene
+    xi = np.array([0.004, 0.002, -0.003, -0.006, 0.003, 0.002])
+    params = (gmap.means, gmap.quats, gmap.log_scales, gmap.colors, gmap.opacity_logits)
+    weights = np.array([1.0, 0.0, 1.0])
+    runs = []
+    for counts in (True, False):
+        obj = FusedPoseLoss(params, tf.rgb, tf.depth_m, tf.sets, tf.lam, tf.intrinsics, RenderSettings(backend="cpu"),
+                            True)
+        losses = obj.evaluate(xi, T.numpy(), (0.05, 0.01), counts=counts)
+        skipped = obj._state[2].counts
+        runs.append((losses, *obj.gradient(weights), obj.output, skipped))
+    (l_c, gx_c, ge_c, out_c, _), (l_n, gx_n, ge_n, out_n, skipped) = runs
+    assert not skipped.any() and out_c.visible_counts.sum() > 0   # the fast render counted nothing ...
+    assert np.array_equal(l_c, l_n) and np.array_equal(gx_c, gx_n) and np.array_equal(ge_c, ge_n)
+    assert torch.equal(out_c.visible_counts, out_n.visible_counts)   # ... its output does
+    assert torch.equal(out_c.color, out_n.color) and torch.equal(out_c.depth, out_n.depth)
+
+
 def test_pose_loss_picks_autograd_off_the_cpu_kernel(scene):
     gmap, tf, _ = scene
     params = (gmap.means, gmap.quats, gmap.log_scales, gmap.colors, gmap.opacity_logits)

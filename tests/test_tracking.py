@@ -61,7 +61,7 @@ def test_nonfinite_loss_keeps_the_last_finite_pose(static_map, monkeypatch):
         def __init__(self, *args):
             self.inner, self.calls = real(*args), 0
 
-        def evaluate(self, xi, T, expo):
+        def evaluate(self, xi, T, expo, counts=True):
             self.calls += 1
             out = self.inner.evaluate(xi, T, expo)
             return out * float("inf") if self.calls == 3 else out

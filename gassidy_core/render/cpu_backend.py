@@ -17,7 +17,7 @@ class _RasterizeCPU(torch.autograd.Function):
     def forward(ctx, means, quats, log_scales, colors, opacity_logits, viewmat, cam_args):
         ext = load_extension()
         (color, depth_acc, alpha, counts, proj, tile_offsets, isect_gauss, final_T, last, rejected) = ext.forward(
-            means, quats, log_scales, colors, opacity_logits, viewmat, *cam_args, NO_WORLD_TABLE
+            means, quats, log_scales, colors, opacity_logits, viewmat, *cam_args, NO_WORLD_TABLE, True
         )
         ctx.cam_args = cam_args
         ctx.save_for_backward(means, quats, log_scales, viewmat, proj, tile_offsets, isect_gauss, final_T, last)
@@ -71,17 +71,21 @@ class PoseOnlyRender:
     params: the five map tensors, float32 contiguous and detached (a ViewSubset's)
     cam_args, world: ``camera_args(intrinsics, settings)`` and :func:`world_table` of
         ``params``, which a caller rendering many poses of one map makes once
+    counts: whether to count the pixels each Gaussian contributes to (``self.counts``;
+        zeros without); only the render a phase ends on needs them
     """
 
     def __init__(self, params: tuple[Tensor, ...], viewmat: Tensor, intrinsics: Intrinsics, settings: RenderSettings,
-                 cam_args: tuple | None = None, world: Tensor | None = None):
+                 cam_args: tuple | None = None, world: Tensor | None = None, counts: bool = True):
         self.ext = load_extension()
         self.params = params
         self.viewmat = viewmat.detach().float().contiguous()
         self.cam_args = camera_args(intrinsics, settings) if cam_args is None else cam_args
         self.world = NO_WORLD_TABLE if world is None else world
         (self.color, self.depth_acc, self.alpha, self.counts, self._proj, self._tile_offsets, self._isect_gauss,
-         self._final_T, self._last, rejected) = self.ext.forward(*params, self.viewmat, *self.cam_args, self.world)
+         self._final_T, self._last, rejected) = self.ext.forward(*params, self.viewmat, *self.cam_args, self.world,
+                                                                 counts)
+        self.has_counts = counts
         self.n_rejected = int(rejected[0])
 
     def viewmat_gradient(self, grad_color: Tensor, grad_depth_acc: Tensor, grad_alpha: Tensor) -> Tensor:

@@ -44,9 +44,10 @@ class AutogradPoseLoss:
         self._graph = None
         self.output: RenderOutput | None = None
 
-    def evaluate(self, xi: np.ndarray, T_start: np.ndarray, expo: tuple[float, float]) -> np.ndarray:
+    def evaluate(self, xi: np.ndarray, T_start: np.ndarray, expo: tuple[float, float], counts: bool = True) -> np.ndarray:
         """[1 + M] float64 losses at the world-to-camera pose ``se3_exp(xi) @ T_start``
-        (xi [6], T_start [4, 4], float64 arrays) and the exposure ``expo``."""
+        (xi [6], T_start [4, 4], float64 arrays) and the exposure ``expo`` (``counts``: as
+        :meth:`FusedPoseLoss.evaluate`'s; this render always counts)."""
         xi = torch.tensor(np.asarray(xi, dtype=np.float64), requires_grad=True)
         ab = torch.tensor(expo, dtype=torch.float32, requires_grad=self.exposure)
         T = se3_exp(xi) @ torch.as_tensor(np.asarray(T_start, dtype=np.float64))
@@ -93,10 +94,12 @@ class FusedPoseLoss:
     def _gain_bias(self, expo: tuple[float, float]) -> tuple[float, float]:
         return (float(np.exp(np.float32(expo[0]))), float(expo[1])) if self.exposure else (1.0, 0.0)
 
-    def evaluate(self, xi: np.ndarray, T_start: np.ndarray, expo: tuple[float, float]) -> np.ndarray:
+    def evaluate(self, xi: np.ndarray, T_start: np.ndarray, expo: tuple[float, float], counts: bool = True) -> np.ndarray:
+        """counts=False skips the per-Gaussian pixel counts (co-visibility), which only the
+        render a phase ends on needs; :attr:`output` renders them if the last call skipped them."""
         T = se3_exp_np(xi) @ np.asarray(T_start, dtype=np.float64)
         view = PoseOnlyRender(self.params, torch.from_numpy(T.astype(np.float32)), self.intrinsics, self.settings,
-                              self.cam_args, self.world)
+                              self.cam_args, self.world, counts)
         gain, bias = self._gain_bias(expo)
         sums = self.ext.pose_terms_forward(view.color, view.depth_acc, view.alpha, self.rgb, self.depth_m,
                                            self.slots, self.n_sets, gain, bias, DEPTH_ALPHA_MIN, COVERED_ALPHA)
@@ -118,6 +121,8 @@ class FusedPoseLoss:
         if self._state is None:
             return None
         view = self._state[2]
+        if not view.has_counts:   # the same render, now with its counts
+            view = PoseOnlyRender(self.params, view.viewmat, self.intrinsics, self.settings, self.cam_args, self.world)
         return RenderOutput(view.color, expected_depth(view.depth_acc, view.alpha), view.alpha, view.counts, "cpu",
                             view.n_rejected)
 

@@ -170,7 +170,10 @@ class Tracker:
 
         it = 0
         for it in range(1, max_iters + 1):
-            comp = objective.evaluate(state[:6], T_start_np, (float(state[6]), float(state[7])))
+            # Pixel counts (co-visibility) only where the phase may end: every fine iteration,
+            # the coarse phase's last (objective.output renders them if it ends early).
+            comp = objective.evaluate(state[:6], T_start_np, (float(state[6]), float(state[7])),
+                                      counts=tol is not None or it == max_iters)
             history.append(comp)
             driving = comp[used]
             # NaN = an empty pixel set (no evidence, contributes nothing); inf = broken.

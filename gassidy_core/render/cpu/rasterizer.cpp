@@ -452,7 +452,7 @@ std::vector<torch::Tensor> forward(torch::Tensor means, torch::Tensor quats, tor
                                    torch::Tensor colors, torch::Tensor opac_logits, torch::Tensor viewmat,
                                    double fx, double fy, double cx, double cy, int64_t W, int64_t H,
                                    double near, double eps2d, std::vector<double> lims,
-                                   std::vector<double> background, torch::Tensor world) {
+                                   std::vector<double> background, torch::Tensor world, bool need_counts) {
   TORCH_CHECK(means.dtype() == torch::kFloat32 && means.is_contiguous(), "means must be contiguous float32");
   const float* WT = world_table(world, means.size(0));
   TORCH_CHECK(background.size() == 3, "background must have 3 values");
@@ -534,7 +534,7 @@ std::vector<torch::Tensor> forward(torch::Tensor means, torch::Tensor quats, tor
         cnt -= contrib;   // masks are -1 where true
         n_term -= term;
       }
-      ICNT[e] = hsum_i(cnt);
+      if (need_counts) ICNT[e] = hsum_i(cnt);
       n_alive -= hsum_i(n_term);
     }
     for (int r = 0; r < TILE; ++r) {
@@ -552,7 +552,8 @@ std::vector<torch::Tensor> forward(torch::Tensor means, torch::Tensor quats, tor
   timer.lap("rasterize");
   torch::Tensor counts = torch::zeros({N}, i32);
   int32_t* CNT = counts.data_ptr<int32_t>();
-  for (int64_t e = 0; e < n_isect; ++e) CNT[IG[e]] += ICNT[e];
+  if (need_counts)  // (the tracker's iterations but the last of a phase need none)
+    for (int64_t e = 0; e < n_isect; ++e) CNT[IG[e]] += ICNT[e];
   torch::Tensor tile_offsets = torch::from_blob(bins.tile_offsets.data(), {(int64_t)n_tiles + 1}, i32).clone();
   torch::Tensor isect_gauss = torch::from_blob(bins.isect_gauss.data(), {n_isect}, i32).clone();
   timer.lap("finish");
@@ -670,12 +671,26 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
   if (need_map_grads) raster_backward(std::true_type{}); else raster_backward(std::false_type{});
 
   timer.lap("raster backward");
-  // Reduce intersection slots per Gaussian.
+  // Reduce intersection slots per Gaussian: each thread owns a range of Gaussians and scans
+  // every entry for its own, so each Gaussian's slots are still added in entry order (the
+  // same sums as one serial pass, whatever the thread count).
   std::vector<float> g2d((size_t)N * G_STRIDE, 0.0f);
-  for (int64_t e = 0; e < n_isect; ++e) {
-    float* dst = g2d.data() + (int64_t)IG[e] * G_STRIDE;
-    const float* src = IGR + e * G_STRIDE;
-    for (int k = 0; k < G_STRIDE; ++k) dst[k] += src[k];
+  const int reduce_teams = (int)std::min<int64_t>(num_threads(), std::max<int64_t>(1, n_isect / 4096));
+#pragma omp parallel num_threads(reduce_teams)
+  {
+#ifdef _OPENMP
+    const int team = omp_get_thread_num(), teams = omp_get_num_threads();
+#else
+    const int team = 0, teams = 1;
+#endif
+    const int64_t lo = N * team / teams, hi = N * (team + 1) / teams;
+    for (int64_t e = 0; e < n_isect; ++e) {
+      const int64_t i = IG[e];
+      if (i < lo || i >= hi) continue;
+      float* dst = g2d.data() + i * G_STRIDE;
+      const float* src = IGR + e * G_STRIDE;
+      for (int k = 0; k < G_STRIDE; ++k) dst[k] += src[k];
+    }
   }
 
   timer.lap("reduce");
