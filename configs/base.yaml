@@ -78,6 +78,8 @@ mapping:
                          # opaque than this and within 5 % of its depth
   max_density: 1.5       # >= 0; keyframes seed no pixel whose cell already holds this many times the first
                          # frame's density of Gaussians on the observed surface (bounded map); 0 = no limit
+  init_fill: true        # after the first frame's fit, seed it again where its own map leaves it unexplained and
+                         # not crowded (the keyframe rule, grid offset by half a step), and fit again; false = once
   probation_downsample: 0  # >= 0; as downsample_first, for the probation copies of excluded objects;
                          # 0 = downsample_first (the first frame's density)
   reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped

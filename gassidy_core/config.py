@@ -441,6 +441,11 @@ class MappingConfig(_Section):
         "times the first frame's seeding density of Gaussians on the observed surface; bounds the map on a "
         "scene seen again and again. 0 = no limit", range=(0, None),
     )
+    init_fill: bool = _field(
+        True, "after the first frame's fit, seed it once more where its own map leaves it unexplained and "
+        "not max_density-crowded (the keyframe rule, on a grid offset by half a step), and fit again; "
+        "false = the first frame seeded once, as SPEC section 3 reads (the first keyframe then doubles the map)",
+    )
     probation_downsample: int = _field(
         0, "keep one in this many pixels of a 640x480 frame (scaled like downsample_first) when re-seeding "
         "an excluded object as probation Gaussians; 0 = downsample_first (the first frame's density)",

@@ -21,6 +21,9 @@ from gassidy_core.render import RenderSettings, render_map
 from gassidy_core.slam.mapping import EXPLAINED_DEPTH_FRAC, Keyframe, Mapper
 
 W, H = 80, 60
+# One Gaussian per 8 pixels at 80x60 (a grid step of 3), as the default factor gives at
+# 320x240: the default seeds every pixel at 80x60, which leaves no room between grid points.
+COARSE_SEEDING = ["mapping.downsample_first=512"]
 
 
 def _keyframe(index: int, f) -> Keyframe:
@@ -47,7 +50,8 @@ def _static_room(*sets: str) -> tuple[int, list[int], list[int]]:
 
 @pytest.fixture(scope="module")
 def uncapped_room():
-    return _static_room("mapping.max_density=0")
+    """Neither the density cap nor the first frame's fill: how the map grew before them."""
+    return _static_room("mapping.max_density=0", "mapping.init_fill=false")
 
 
 def test_a_static_room_seen_again_barely_grows_the_map_at_explained_alpha_half():
@@ -69,7 +73,7 @@ def test_max_density_slows_the_growth_once_the_surface_is_dense(uncapped_room):
     """mapping.max_density 1.5 (the default): measured at 80x60, the last six keyframes
     grow the map by 3.0 % instead of 6.3 %, and it ends 7 % smaller."""
     _, _, free = uncapped_room
-    _, _, capped = _static_room()
+    _, _, capped = _static_room("mapping.init_fill=false")
     assert load_config("synthetic").mapping.max_density == 1.5
     late_free, late_capped = free[-1] - free[5], capped[-1] - capped[5]
     assert capped[-1] < 0.97 * free[-1], (capped, free)
@@ -127,3 +131,54 @@ def test_crowded_counts_the_gaussians_on_the_observed_surface_per_cell_as_a_naiv
     assert 0 < int(want.sum()) < want.numel()
     off = Mapper(load_config("base", ["mapping.max_density=0"]).mapping, cfg.loss, K, RenderSettings())
     assert not bool(off.crowded(gmap, kf).any())       # max_density 0: no limit
+
+
+def test_the_first_frame_is_filled_where_its_own_fit_leaves_it_unexplained():
+    """mapping.init_fill: after the first fit, the frame's unexplained pixels are seeded
+    once more, on the grid shifted by half a step (between the first pass's points, none on
+    them), and the map then explains much more of its own frame; off, the first frame is
+    seeded once."""
+    seq = generate_sequence("static", n_frames=2, width=W, height=H, seed=1)
+    kf = _keyframe(0, seq.frames[0])
+    maps, explained = {}, {}
+    for fill in (False, True):
+        cfg = load_config("synthetic", [f"mapping.init_fill={str(fill).lower()}"] + COARSE_SEEDING)
+        mapper = Mapper(cfg.mapping, cfg.loss, seq.frames[0].intrinsics, RenderSettings())
+        gmap = GaussianMap.empty()
+        stats = mapper.initialize(gmap, kf)
+        maps[fill] = gmap
+        usable = mapper.usable_pixels(kf, set())
+        explained[fill] = 1.0 - float(mapper.unexplained(gmap, kf, usable).sum()) / float(usable.sum())
+        if fill:
+            assert stats.iterations == cfg.mapping.init_iters + cfg.mapping.iters
+        else:
+            assert stats.iterations == cfg.mapping.init_iters
+    assert len(maps[True]) > 1.3 * len(maps[False])
+    assert explained[True] > explained[False] + 0.2, explained   # measured 0.53 -> 0.83 at 80x60
+    # The second pass seeds between the first pass's points: no two Gaussians were seeded
+    # from the same pixel (their means start on distinct rays; after the fit they stay apart).
+    cfg = load_config("synthetic", COARSE_SEEDING)
+    mapper = Mapper(cfg.mapping, cfg.loss, seq.frames[0].intrinsics, RenderSettings())
+    everything = torch.ones(H, W, dtype=torch.bool) & (kf.depth_m > 0)
+    first = mapper.seed_gaussians(kf, cfg.mapping.downsample_first, everything)
+    second = mapper.seed_gaussians(kf, cfg.mapping.downsample_first, everything, half_step=True)
+    d = torch.cdist(first.means, second.means)
+    assert float(d.min()) > 0.0 and len(second) > 0.5 * len(first)
+    # Where the grid holds every pixel (the default factor at 80x60: step 1) there is
+    # nothing between its points, and the fill adds nothing.
+    fine = load_config("synthetic")
+    fine_mapper = Mapper(fine.mapping, fine.loss, seq.frames[0].intrinsics, RenderSettings())
+    assert fine_mapper._grid(fine.mapping.downsample_first)[1] == 1
+    assert len(fine_mapper.seed_gaussians(kf, fine.mapping.downsample_first, everything, half_step=True)) == 0
+
+
+def test_the_first_frames_fill_brings_forward_what_the_first_keyframe_added(uncapped_room):
+    """With the fill and the cap, measured at 80x60 (grid step 3): the first frame seeds
+    630 instead of 309, the first keyframe then adds 80 instead of 308, and twelve
+    keyframes later the map is within a few per cent of the unfilled one's size (772
+    against 739): the early map is the size the run keeps, not half of it."""
+    seeded, added, sizes = _static_room(*COARSE_SEEDING)
+    seeded_once, added_once, sizes_once = _static_room("mapping.init_fill=false", *COARSE_SEEDING)
+    assert seeded > 1.3 * seeded_once
+    assert added[0] < 0.15 * seeded and added_once[0] > 0.3 * seeded_once, (added, added_once)
+    assert abs(sizes[-1] - sizes_once[-1]) < 0.08 * sizes_once[-1], (sizes, sizes_once)

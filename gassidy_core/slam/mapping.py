@@ -101,7 +101,7 @@ class Mapper:
 
     # ------------------------------------------------------------------ seeding
 
-    def seed_gaussians(self, kf: Keyframe, factor: int, candidates: Tensor) -> GaussianMap:
+    def seed_gaussians(self, kf: Keyframe, factor: int, candidates: Tensor, half_step: bool = False) -> GaussianMap:
         """Gaussians at about 1/``factor`` of the candidate pixels (at least one), with
         ``factor`` meant for a 640x480 frame: at a smaller processing resolution the
         effective factor shrinks with the pixel count, so the map gets the paper's density.
@@ -111,6 +111,8 @@ class Mapper:
         black speckles in the render of the seeding frame itself); a grid covers evenly.
 
         candidates: Tensor  # [H, W] bool
+        half_step           # the keyframe's grid shifted by half a step both ways (between its
+                            # points: the first frame's second pass); none where the step is 1
         """
         intr = self.intrinsics
         factor, step = self._grid(factor)
@@ -119,6 +121,10 @@ class Mapper:
             return GaussianMap.empty()
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + kf.index)
         oy, ox = (int(v) for v in torch.randint(step, (2,), generator=g))
+        if half_step:
+            if step < 2:   # the grid holds every pixel: there is none between its points
+                return GaussianMap.empty()
+            oy, ox = (oy + step // 2) % step, (ox + step // 2) % step
         on_grid = torch.zeros(h, w, dtype=torch.bool)
         on_grid[oy::step, ox::step] = True
         idx = (candidates & on_grid).reshape(-1).nonzero().squeeze(1)
@@ -346,7 +352,22 @@ class Mapper:
         rng = torch.Generator().manual_seed(self.seed)
         loss = self._optimise(gmap, self.window, self.cfg.init_iters, kf.excluded_ids, rng)
         pruned = self._prune_transparent(gmap)
-        return MappingStats(len(new), 0, pruned, self.cfg.init_iters, loss, (time.perf_counter() - t0) * 1e3)
+        n_new, iters = len(new), self.cfg.init_iters
+        if self.cfg.init_fill:
+            # The fitted first map renders 0.9 opaque on average but above explained_alpha on
+            # few pixels (synthetic walking: 2.6 %), so the first keyframe used to seed nearly
+            # everywhere and double the map 30 frames in. The same rule on the first frame
+            # itself: the map starts at the density keyframes lead it to.
+            keep = self.usable_pixels(kf, kf.excluded_ids)
+            todo = self.unexplained(gmap, kf, keep) & ~self.crowded(gmap, kf)
+            fill = self.seed_gaussians(kf, self.cfg.downsample_first, todo, half_step=True)
+            if len(fill):
+                gmap.add(fill)
+                n_new += len(fill)
+                loss = self._optimise(gmap, self.window, self.cfg.iters, kf.excluded_ids, rng)
+                pruned += self._prune_transparent(gmap)
+                iters += self.cfg.iters
+        return MappingStats(n_new, 0, pruned, iters, loss, (time.perf_counter() - t0) * 1e3)
 
     def add_keyframe(self, gmap: GaussianMap, kf: Keyframe, excluded_now: set[int]) -> MappingStats:
         """Prune excluded objects, add new Gaussians, optimise the window (SPEC §5)."""
