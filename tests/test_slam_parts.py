@@ -65,6 +65,16 @@ def _images(seed: int = 0, dtype: torch.dtype = torch.float64):
     return rr, rd, rgb, depth
 
 
+def _count_compiled_sums(monkeypatch) -> list:
+    """A list that grows by one at every call of the compiled segment sums."""
+    from gassidy_core.slam import losses
+
+    calls: list = []
+    real = losses._SegmentSums.forward
+    monkeypatch.setattr(losses._SegmentSums, "forward", staticmethod(lambda *a: calls.append(1) or real(*a)))
+    return calls
+
+
 def _naive_loss(rr, rd, rgb, depth, pix: torch.Tensor, lam: float) -> torch.Tensor:
     """L on one pixel set with plain masked means (the reference)."""
     if not bool(pix.any()):
@@ -178,9 +188,7 @@ def test_compiled_id_image_sums_match_the_naive_loop_in_value_and_gradient(monke
     depth64[11, :] = 0.0                  # object 4 has no valid depth: photometric only
     order = [7, 42, 3, 4]                 # 42 absent -> NaN
     weights = torch.tensor([1.0, 0.5, 2.0, -1.5, 0.75], dtype=torch.float64)
-    calls = []
-    real = losses._SegmentSums.forward
-    monkeypatch.setattr(losses._SegmentSums, "forward", staticmethod(lambda *a: calls.append(1) or real(*a)))
+    calls = _count_compiled_sums(monkeypatch)
 
     def run(dtype, fn):
         a = rr64.to(dtype).clone().requires_grad_()
@@ -622,9 +630,7 @@ def test_masked_loss_compiled_path_matches_naive_value_and_gradient(monkeypatch)
     ids = torch.zeros(H, W, dtype=torch.int64)
     ids[1:7, 3:9] = 4
     ids[9:, 2:] = 6
-    calls = []
-    real = losses._SegmentSums.forward
-    monkeypatch.setattr(losses._SegmentSums, "forward", staticmethod(lambda *a: calls.append(1) or real(*a)))
+    calls = _count_compiled_sums(monkeypatch)
 
     def run(dtype, exclude):
         a = rr64.to(dtype).clone().requires_grad_()
