@@ -215,7 +215,7 @@ class Tracker:
             subset = ViewSubset(gmap, T_w2c.to(torch.float32), frame.intrinsics)
             objective = pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
                                   self.render_settings, self.cfg.exposure)
-            return float(objective.evaluate(np.zeros(6), T_w2c.to(torch.float64).numpy(), exposure)[0])
+            return float(objective.evaluate(np.zeros(6), T_w2c.to(torch.float64).numpy(), exposure, counts=False)[0])
 
     def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame,
                exposure: tuple[float, float] = (0.0, 0.0)) -> tuple[PhaseResult, LossFlows]:
