@@ -24,6 +24,14 @@ TRANSLATION_M = 0.05               # ... and move this far (tracking rejects mor
 SIGMAS = 3.33                      # alpha = opacity * exp(-d^2 / 2) >= 1/255 needs d <= 3.33 sigma
 
 
+def _camera_balls(means: Tensor, log_scales: Tensor, viewmat: Tensor) -> tuple[Tensor, Tensor]:
+    """(p [N, 3], r [N]): each Gaussian's mean in the camera frame of ``viewmat`` and the
+    radius of its alpha >= 1/255 ball (``SIGMAS`` of its largest axis), detached."""
+    V = viewmat.detach().to(means.dtype)
+    p = means.detach() @ V[:3, :3].T + V[:3, 3]
+    return p, SIGMAS * log_scales.detach().amax(1).exp()
+
+
 def in_view(means: Tensor, log_scales: Tensor, viewmat: Tensor, intrinsics: Intrinsics,
             rotation_rad: float = ROTATION_RAD, translation_m: float = TRANSLATION_M) -> Tensor:
     """[N] bool: may this Gaussian touch the image seen from ``viewmat`` (world-to-camera
@@ -35,10 +43,9 @@ def in_view(means: Tensor, log_scales: Tensor, viewmat: Tensor, intrinsics: Intr
     the Gaussian's alpha >= 1/255 ball (``SIGMAS`` of its largest axis) subtends
     asin(radius / d). Within ``radius + t`` of the camera it is always kept."""
     with torch.no_grad():
-        V = viewmat.detach().to(means.dtype)
-        p = means.detach() @ V[:3, :3].T + V[:3, 3]
+        p, r = _camera_balls(means, log_scales, viewmat)
         dist = p.norm(dim=1)
-        reach = SIGMAS * log_scales.detach().amax(1).exp() + translation_m
+        reach = r + translation_m
         near = dist <= reach + 1e-3
         k = intrinsics
         half_x = max(k.cx, k.width - 1 - k.cx) + 0.5
@@ -65,9 +72,7 @@ def reaches_boxes(means: Tensor, log_scales: Tensor, viewmat: Tensor, intrinsics
     the rasteriser draws; ``margin_px`` covers its 2D dilation. A ball that reaches the
     camera plane is always kept."""
     with torch.no_grad():
-        V = viewmat.detach().to(means.dtype)
-        p = means.detach() @ V[:3, :3].T + V[:3, 3]
-        r = SIGMAS * log_scales.detach().amax(1).exp()
+        p, r = _camera_balls(means, log_scales, viewmat)
         z = p[:, 2]
         z_min = z - r
         close = z_min <= 1e-3

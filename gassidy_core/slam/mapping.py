@@ -183,6 +183,11 @@ class Mapper:
         pixel_cell = (torch.arange(h) // cell)[:, None] * cols + (torch.arange(w) // cell)[None, :]
         return counts[pixel_cell] >= limit * cell * cell / factor
 
+    def fill_pixels(self, gmap: GaussianMap, kf: Keyframe, candidates: Tensor) -> Tensor:
+        """[H, W] bool: the ``candidates`` a keyframe seeds at the first frame's density: those
+        the map does not explain and whose cell is not yet crowded (``mapping.max_density``)."""
+        return self.unexplained(gmap, kf, candidates) & ~self.crowded(gmap, kf)
+
     def _pixels_of_means(self, gmap: GaussianMap, kf: Keyframe) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(u, v, z, inside), each [N]: the pixel each Gaussian's mean projects to (rounded),
         its camera depth, and whether it lies in front of the keyframe's camera and in its
@@ -325,12 +330,13 @@ class Mapper:
         fitted: set[int] = set()
         boxes: list[tuple[int, int, int, int]] = []   # each fitted object's pixel box
         for oid in sorted(excluded_now):
-            candidates = (kf.id_image == oid) & (kf.depth_m > 0)
+            pixels = kf.id_image == oid
+            candidates = pixels & (kf.depth_m > 0)
             if not bool(candidates.any()):
                 continue
             gmap.add(self.seed_gaussians(kf, self.cfg.probation_factor, candidates))
             fitted.add(oid)
-            ys, xs = (kf.id_image == oid).nonzero(as_tuple=True)
+            ys, xs = pixels.nonzero(as_tuple=True)
             boxes.append((int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())))
         n_new = len(gmap) - first_new
         if n_new:
@@ -358,8 +364,7 @@ class Mapper:
             # few pixels (synthetic walking: 2.6 %), so the first keyframe used to seed nearly
             # everywhere and double the map 30 frames in. The same rule on the first frame
             # itself: the map starts at the density keyframes lead it to.
-            keep = self.usable_pixels(kf, kf.excluded_ids)
-            todo = self.unexplained(gmap, kf, keep) & ~self.crowded(gmap, kf)
+            todo = self.fill_pixels(gmap, kf, self.usable_pixels(kf, kf.excluded_ids))
             fill = self.seed_gaussians(kf, self.cfg.downsample_first, todo, half_step=True)
             if len(fill):
                 gmap.add(fill)
@@ -382,7 +387,7 @@ class Mapper:
         # explained pixels whose colour is off by > 0.1 was tried: crowd 3.74 against 3.42
         # cm, synthetic walking no better; not kept.)
         keep = self.usable_pixels(kf, excluded_now | kf.excluded_ids)
-        todo = self.unexplained(gmap, kf, keep) & ~self.crowded(gmap, kf)
+        todo = self.fill_pixels(gmap, kf, keep)
         n_new = 0
         passes = [(todo, self.cfg.downsample_first)]
         if self.cfg.seed_explained:

@@ -54,6 +54,9 @@ constexpr int64_t CHUNK = 2048;  // pixels per partial sum
 
 int n_threads() { return std::max(1, at::get_num_threads()); }
 
+// Chunks of CHUNK pixels the slots make (at least one, so partial-sum buffers are never empty).
+int64_t n_chunks_of(const torch::Tensor& slots) { return std::max<int64_t>(1, (slots.numel() + CHUNK - 1) / CHUNK); }
+
 // Calls f(p, s, chunk) for every pixel p whose set s = slots[p] is one of the n_slots (the
 // rest, slots[p] == n_slots, belong to no set), the pixels of each chunk of CHUNK in order
 // on one thread, the chunks in parallel.
@@ -61,7 +64,7 @@ template <typename F>
 inline void for_each_set_pixel(const torch::Tensor& slots, int64_t n_slots, F&& f) {
   const int64_t n = slots.numel();
   const int64_t* sl = slots.data_ptr<int64_t>();
-  const int64_t n_chunks = (n + CHUNK - 1) / CHUNK;
+  const int64_t n_chunks = n_chunks_of(slots);
 #pragma omp parallel for schedule(static) num_threads(n_threads())
   for (int64_t c = 0; c < n_chunks; ++c) {
     const int64_t end = std::min(n, (c + 1) * CHUNK);
@@ -71,8 +74,6 @@ inline void for_each_set_pixel(const torch::Tensor& slots, int64_t n_slots, F&& 
     }
   }
 }
-
-int64_t n_chunks_of(const torch::Tensor& slots) { return std::max<int64_t>(1, (slots.numel() + CHUNK - 1) / CHUNK); }
 
 // sums [n_slots, 4] float64 of add(row of set s, p) over the set pixels: one partial sum per
 // chunk of pixels, then the chunks in order, so the result does not depend on the thread
