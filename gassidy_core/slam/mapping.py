@@ -37,6 +37,7 @@ from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import backproject_depth, se3_inverse
 from gassidy_core.render import RenderSettings, render, render_map
 from gassidy_core.render.culling import ViewSubset, in_view, reaches_boxes
+from gassidy_core.slam.adam import TensorAdam
 from gassidy_core.slam.losses import apply_exposure, isotropic_scale_regulariser, masked_loss
 from gassidy_core.slam.threads import set_thread_team
 
@@ -270,13 +271,9 @@ class Mapper:
         params = gmap.parameters()
         for t in params.values():
             t.requires_grad_(True)
-        optim = torch.optim.Adam([
-            {"params": [params["means"]], "lr": c.lr_means},
-            {"params": [params["colors"]], "lr": c.lr_colors},
-            {"params": [params["opacity_logits"]], "lr": c.lr_opacity},
-            {"params": [params["log_scales"]], "lr": c.lr_scales},
-            {"params": [params["quats"]], "lr": c.lr_rotations},
-        ])
+        optim = TensorAdam([(params["means"], c.lr_means), (params["colors"], c.lr_colors),
+                            (params["opacity_logits"], c.lr_opacity), (params["log_scales"], c.lr_scales),
+                            (params["quats"], c.lr_rotations)])
         newest = keyframes[-1]
         loss_value = float("nan")
         wanted = None if only_ids is None else torch.tensor(sorted(only_ids))
@@ -300,7 +297,7 @@ class Mapper:
             loss = loss + c.scale_reg * isotropic_scale_regulariser(gmap.log_scales, reg_count)
             if not torch.isfinite(loss):
                 break  # keep the last finite state; the next keyframe tries again
-            optim.zero_grad(set_to_none=True)
+            optim.zero_grad()
             loss.backward()
             if frozen is not None:
                 for t in params.values():

@@ -30,41 +30,11 @@ from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_exp_np
 from gassidy_core.render import RenderOutput, RenderSettings
 from gassidy_core.render.culling import ViewSubset
+from gassidy_core.slam.adam import Adam
 from gassidy_core.slam.dynamics import LossFlows
 from gassidy_core.slam.losses import PixelSets, pixel_sets
 from gassidy_core.slam.pose_loss import pose_loss
 EXPOSURE_LR = 0.01  # Adam rate of the exposure (a, b), as MonoGS's tracking
-
-
-class Adam:
-    """torch.optim.Adam's update (betas 0.9 / 0.999, eps 1e-8, no weight decay) on one
-    float64 vector with a learning rate per entry, in numpy: the tracker steps an
-    8-vector tens of times per frame, where torch's per-call cost was most of the step
-    (tested against torch.optim.Adam)."""
-
-    BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
-
-    def __init__(self, lr: np.ndarray):
-        self.lr = np.array(lr, dtype=np.float64)  # [n] the rate of each entry; 0 freezes it
-        self.m = np.zeros_like(self.lr)
-        self.v = np.zeros_like(self.lr)
-        self.t = 0
-
-    def continued(self, lr: np.ndarray) -> "Adam":
-        """A copy that goes on from these moment estimates with other learning rates."""
-        new = Adam(lr)
-        new.m, new.v, new.t = self.m.copy(), self.v.copy(), self.t
-        return new
-
-    def step(self, x: np.ndarray, grad: np.ndarray) -> np.ndarray:
-        """x after one step along ``grad`` (both [n])."""
-        self.t += 1
-        self.m = self.BETA1 * self.m + (1.0 - self.BETA1) * grad
-        self.v = self.BETA2 * self.v + (1.0 - self.BETA2) * grad * grad
-        bias1 = 1.0 - self.BETA1 ** self.t
-        bias2 = 1.0 - self.BETA2 ** self.t
-        denom = np.sqrt(self.v) / np.sqrt(bias2) + self.EPS
-        return x - (self.lr / bias1) * self.m / denom
 
 
 @dataclass
