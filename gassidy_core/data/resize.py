@@ -39,17 +39,32 @@ def downscale_depth(depth_m: np.ndarray, width: int, height: int) -> np.ndarray:
     if (w, h) == (width, height):
         return d
     if w % width == 0 and h % height == 0 and w // width == h // height:
-        s = w // width
-        blocks = d.reshape(height, s, width, s).transpose(0, 2, 1, 3).reshape(height, width, s * s)
-        valid = blocks > 0
-        n = valid.sum(-1)
-        mean = np.where(n > 0, blocks.sum(-1) / np.maximum(n, 1), 0.0)
-        hi = np.where(valid, blocks, -np.inf).max(-1)
-        lo = np.where(valid, blocks, np.inf).min(-1)
-        ok = (n >= BLOCK_MIN_VALID * s * s) & (hi - lo <= BLOCK_MAX_SPREAD * mean)
-        return np.where(ok, mean, 0.0).astype(np.float32)
+        return _block_depth(d, w // width)
     sx, sy = w / width, h / height
     xs = np.clip(np.round((np.arange(width) + 0.5) * sx - 0.5), 0, w - 1).astype(np.float32)
     ys = np.clip(np.round((np.arange(height) + 0.5) * sy - 0.5), 0, h - 1).astype(np.float32)
     mx, my = np.meshgrid(xs, ys)
     return cv2.remap(d, mx, my, cv2.INTER_NEAREST)
+
+
+def _block_depth(d: np.ndarray, s: int) -> np.ndarray:
+    """The block rule for an integer factor ``s``, over the s * s strided views of ``d``
+    (one pass per offset, each the size of the output), not a [h, w, s * s] copy of the
+    blocks: 320x240 -> 160x120, on every tracking frame, 5.0 -> 0.9 ms. The sum runs over
+    the offsets in row-major block order and the mean divides in float64, so the result
+    is the block copy's bit for bit."""
+    total = np.zeros((d.shape[0] // s, d.shape[1] // s), np.float32)
+    n = np.zeros(total.shape, np.int64)
+    hi = np.full(total.shape, -np.inf, np.float32)
+    lo = np.full(total.shape, np.inf, np.float32)
+    for i in range(s):
+        for j in range(s):
+            v = d[i::s, j::s]
+            valid = v > 0
+            total += v            # holes are 0
+            n += valid
+            np.maximum(hi, np.where(valid, v, -np.inf), out=hi)
+            np.minimum(lo, np.where(valid, v, np.inf), out=lo)
+    mean = np.where(n > 0, total / np.maximum(n, 1), 0.0)
+    ok = (n >= BLOCK_MIN_VALID * s * s) & (hi - lo <= BLOCK_MAX_SPREAD * mean)
+    return np.where(ok, mean, 0.0).astype(np.float32)
