@@ -70,15 +70,18 @@ def threshold_margin(params, viewmat, intr=INTR) -> float:
     return min(margin, ((T - TRANSMITTANCE_MIN).abs() / TRANSMITTANCE_MIN).min().item())
 
 
-def _render_both(params, viewmat, intr=INTR, background=(0.2, 0.5, 0.1)):
+def _render_both(params, viewmat, intr=INTR, background=(0.2, 0.5, 0.1), no_gradient=None):
     """The CPU kernel (float32) and the reference in float64: the gradients' truth, so the
-    comparison measures the kernel's error, not the reference's float32 rounding."""
+    comparison measures the kernel's error, not the reference's float32 rounding.
+    no_gradient: [H, W] bool, pixels the loss does not read (their upstream gradients 0)."""
     out = {}
     grads = {}
     weights = torch.Generator().manual_seed(99)
     wc = torch.rand(intr.height, intr.width, 3, generator=weights, dtype=torch.float64)
     wd = torch.rand(intr.height, intr.width, generator=weights, dtype=torch.float64)
     wa = torch.rand(intr.height, intr.width, generator=weights, dtype=torch.float64)
+    if no_gradient is not None:
+        wc[no_gradient], wd[no_gradient], wa[no_gradient] = 0.0, 0.0, 0.0
     for backend, dtype in (("cpu", torch.float32), ("reference", torch.float64)):
         leaves = [p.to(dtype).clone().requires_grad_(True) for p in params]
         leaves.append(viewmat.to(dtype).clone().requires_grad_(True))
@@ -127,6 +130,50 @@ def test_cpu_kernel_matches_reference(name):
         assert grads["cpu"][1].norm() < 1e-5 * grads["reference"][0].norm()
         assert grads["reference"][1].norm() < 1e-9 * grads["reference"][0].norm()
     assert_grads_close(grads["cpu"], grads["reference"], skip=("quats",) if name == "isotropic" else ())
+
+
+def _partly_read_image(intr=INTR) -> torch.Tensor:
+    """[H, W] bool, the pixels the loss does not read (the tracker's object pixels, whose
+    rows the backward skips): a whole row of 16x16 tiles, some pixel rows of the others
+    (tiles where the skipping walk runs), and 30 % of the pixels elsewhere."""
+    mask = torch.rand(intr.height, intr.width, generator=torch.Generator().manual_seed(5)) < 0.3
+    mask[16:32] = True
+    mask[36:42] = True
+    mask[:6, :32] = True
+    mask[10:12, 16:] = True
+    return mask
+
+
+@needs_cpu_kernel
+@pytest.mark.parametrize("name", ["anisotropic", "dense_overlapping"])
+def test_cpu_kernel_gradients_match_reference_where_part_of_the_image_is_not_read(name):
+    params = random_scene(250, seed=SCENE_SEEDS[name], **SCENES[name])
+    viewmat = pose()
+    assert threshold_margin(params, viewmat) > 1e-5
+    _, grads = _render_both(params, viewmat, no_gradient=_partly_read_image())
+    assert_grads_close(grads["cpu"], grads["reference"])
+    # and it is not the full image's gradient
+    _, full = _render_both(params, viewmat)
+    assert not torch.allclose(grads["cpu"][5], full["cpu"][5], rtol=1e-2)
+
+
+@needs_cpu_kernel
+def test_pose_only_gradient_where_part_of_the_image_is_not_read_matches_reference():
+    from gassidy_core.render.cpu_backend import PoseOnlyRender
+
+    params = random_scene(250, seed=SCENE_SEEDS["dense_overlapping"], **SCENES["dense_overlapping"])
+    viewmat = pose()
+    no_gradient = _partly_read_image()
+    _, grads = _render_both(params, viewmat, background=(0.0, 0.0, 0.0), no_gradient=no_gradient)
+    weights = torch.Generator().manual_seed(99)
+    wc, wd, wa = (torch.rand(*shape, generator=weights, dtype=torch.float64).float()
+                  for shape in ((INTR.height, INTR.width, 3), (INTR.height, INTR.width), (INTR.height, INTR.width)))
+    wc[no_gradient], wd[no_gradient], wa[no_gradient] = 0.0, 0.0, 0.0
+    view = PoseOnlyRender(tuple(p.contiguous() for p in params), viewmat, INTR, RenderSettings())
+    # loss = sum(color * wc) + sum(depth_acc * wd) + sum(alpha * wa): depth * alpha is depth_acc
+    g_view = view.viewmat_gradient(wc.contiguous(), wd.contiguous(), wa.contiguous())
+    ref = grads["reference"][5]
+    assert ((g_view.double() - ref).norm() / ref.norm()).item() < 1e-4
 
 
 def test_threshold_margin_detects_a_pixel_on_the_alpha_threshold():

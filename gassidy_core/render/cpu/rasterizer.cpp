@@ -607,14 +607,27 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
     // behind the current Gaussian, the incoming gradients, and the last contributor.
     vf T[TILE], Sr[TILE], Sg[TILE], Sb[TILE], Sd[TILE], gcr[TILE], gcg[TILE], gcb[TILE], gd[TILE], gextra[TILE];
     vi lst[TILE];
+    // A pixel whose incoming gradients are all zero (the tracker's coarse phase: every
+    // object's pixels; the fine phase: the excluded ones') adds exact zeros to every sum,
+    // and its transmittance and colour walk serve only itself: a row of such pixels is
+    // skipped, and the walk starts at the last contributor of a pixel that has a gradient.
+    // The same sums: on crowd frames the pose gradient came out bit for bit, the map's
+    // to float rounding (the skipping walk is compiled apart and may contract its
+    // arithmetic differently). Pose-only backward, crowd frame 140 at 160x120 (38 % of
+    // the pixels in objects, coarse phase): 2.39 -> 2.09 ms; with every pixel read, the same.
+    bool live[TILE];
     int max_last = 0;
     for (int r = 0; r < TILE; ++r) {
       Sr[r] = Sg[r] = Sb[r] = Sd[r] = vf{};
       T[r] = splat(1.0f); lst[r] = vi{}; gcr[r] = gcg[r] = gcb[r] = gd[r] = gextra[r] = vf{};
+      live[r] = false;
       const int y = y0 + r;
       if (y >= cam.height) continue;
       for (int j = 0; j < TILE && x0 + j < cam.width; ++j) {
         const int64_t o = (int64_t)y * cam.width + x0 + j;
+        if (GC[3 * o] == 0.0f && GC[3 * o + 1] == 0.0f && GC[3 * o + 2] == 0.0f && GD[o] == 0.0f && GA[o] == 0.0f)
+          continue;
+        live[r] = true;
         T[r][j] = TF[o]; lst[r][j] = LAST[o];
         gcr[r][j] = GC[3 * o]; gcg[r][j] = GC[3 * o + 1]; gcb[r][j] = GC[3 * o + 2]; gd[r][j] = GD[o];
         // d/dalpha_i of (T_final * bg) and of the opacity output (1 - T_final), before
@@ -623,49 +636,64 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
         max_last = std::max(max_last, (int)LAST[o]);
       }
     }
-    for (int e = start + max_last - 1; e >= start; --e) {
-      if (e - PREFETCH >= start) __builtin_prefetch(PJ + (int64_t)IG[e - PREFETCH] * P_STRIDE);
-      const float* P = PJ + (int64_t)IG[e] * P_STRIDE;
-      int r0, r1;
-      if (!reachable_rows(P, y0, r0, r1)) continue;
-      const float mx = P[P_MX], my = P[P_MY], ca = P[P_CA], cbb = P[P_CB], cc = P[P_CC], op = P[P_OP];
-      const float gr = P[P_R], gg = P[P_G], gb = P[P_B], gz = P[P_Z];
-      const vi local = splat_i(e - start);  // entry is active where lst > local
-      const vf dx = px - mx;
-      vf a_mx{}, a_my{}, a_ca{}, a_cb{}, a_cc{}, a_op{}, a_r{}, a_g{}, a_b{}, a_z{};
-      for (int r = r0; r <= r1; ++r) {
-        const float dy = (float)(y0 + r) - my;
-        vf g;
-        const vf a = row_alpha(op, ca, cbb, cc, dx, dy, g);
-        const vi active = (lst[r] > local) & (a >= ALPHA_MIN);
-        const vf one_m = 1.0f - a;
-        const vf inv_one_m = 1.0f / one_m;  // one division per row, not two
-        const vf Ti = active ? T[r] * inv_one_m : T[r];
-        const vf w = active ? a * Ti : vf{};
-        if (MAP) { a_r += w * gcr[r]; a_g += w * gcg[r]; a_b += w * gcb[r]; }
-        a_z += w * gd[r];
-        vf dL_da = Ti * ((gr - Sr[r]) * gcr[r] + (gg - Sg[r]) * gcg[r] + (gb - Sb[r]) * gcb[r] + (gz - Sd[r]) * gd[r]) +
-                   gextra[r] * inv_one_m;
-        // alpha = min(0.99, op * G): no gradient through the clamp.
-        dL_da = (active & (op * g < ALPHA_MAX)) ? dL_da : vf{};
-        if (MAP) a_op += dL_da * g;
-        const vf dL_dpow = dL_da * op * g;
-        a_mx += dL_dpow * (ca * dx + cbb * dy);
-        a_my += dL_dpow * (cbb * dx + cc * dy);
-        a_ca += dL_dpow * (-0.5f * dx * dx);
-        a_cb += dL_dpow * (-dx * dy);
-        a_cc += dL_dpow * (-0.5f * dy * dy);
-        Sr[r] = active ? a * gr + one_m * Sr[r] : Sr[r];
-        Sg[r] = active ? a * gg + one_m * Sg[r] : Sg[r];
-        Sb[r] = active ? a * gb + one_m * Sb[r] : Sb[r];
-        Sd[r] = active ? a * gz + one_m * Sd[r] : Sd[r];
-        T[r] = Ti;
+    // (The skipping walk is a second instantiation: its row test in the inner loop cost
+    // the all-live tiles ~5 %.)
+    auto walk = [&](auto skip_tag) {
+      constexpr bool SKIP = decltype(skip_tag)::value;
+      for (int e = start + max_last - 1; e >= start; --e) {
+        if (e - PREFETCH >= start) __builtin_prefetch(PJ + (int64_t)IG[e - PREFETCH] * P_STRIDE);
+        const float* P = PJ + (int64_t)IG[e] * P_STRIDE;
+        int r0, r1;
+        if (!reachable_rows(P, y0, r0, r1)) continue;
+        if (SKIP) {
+          while (r0 <= r1 && !live[r0]) ++r0;
+          while (r1 >= r0 && !live[r1]) --r1;
+          if (r0 > r1) continue;
+        }
+        const float mx = P[P_MX], my = P[P_MY], ca = P[P_CA], cbb = P[P_CB], cc = P[P_CC], op = P[P_OP];
+        const float gr = P[P_R], gg = P[P_G], gb = P[P_B], gz = P[P_Z];
+        const vi local = splat_i(e - start);  // entry is active where lst > local
+        const vf dx = px - mx;
+        vf a_mx{}, a_my{}, a_ca{}, a_cb{}, a_cc{}, a_op{}, a_r{}, a_g{}, a_b{}, a_z{};
+        for (int r = r0; r <= r1; ++r) {
+          if (SKIP && !live[r]) continue;
+          const float dy = (float)(y0 + r) - my;
+          vf g;
+          const vf a = row_alpha(op, ca, cbb, cc, dx, dy, g);
+          const vi active = (lst[r] > local) & (a >= ALPHA_MIN);
+          const vf one_m = 1.0f - a;
+          const vf inv_one_m = 1.0f / one_m;  // one division per row, not two
+          const vf Ti = active ? T[r] * inv_one_m : T[r];
+          const vf w = active ? a * Ti : vf{};
+          if (MAP) { a_r += w * gcr[r]; a_g += w * gcg[r]; a_b += w * gcb[r]; }
+          a_z += w * gd[r];
+          vf dL_da = Ti * ((gr - Sr[r]) * gcr[r] + (gg - Sg[r]) * gcg[r] + (gb - Sb[r]) * gcb[r] + (gz - Sd[r]) * gd[r]) +
+                     gextra[r] * inv_one_m;
+          // alpha = min(0.99, op * G): no gradient through the clamp.
+          dL_da = (active & (op * g < ALPHA_MAX)) ? dL_da : vf{};
+          if (MAP) a_op += dL_da * g;
+          const vf dL_dpow = dL_da * op * g;
+          a_mx += dL_dpow * (ca * dx + cbb * dy);
+          a_my += dL_dpow * (cbb * dx + cc * dy);
+          a_ca += dL_dpow * (-0.5f * dx * dx);
+          a_cb += dL_dpow * (-dx * dy);
+          a_cc += dL_dpow * (-0.5f * dy * dy);
+          Sr[r] = active ? a * gr + one_m * Sr[r] : Sr[r];
+          Sg[r] = active ? a * gg + one_m * Sg[r] : Sg[r];
+          Sb[r] = active ? a * gb + one_m * Sb[r] : Sb[r];
+          Sd[r] = active ? a * gz + one_m * Sd[r] : Sd[r];
+          T[r] = Ti;
+        }
+        float* G = IGR + (int64_t)e * G_STRIDE;
+        G[G_MX] = hsum(a_mx); G[G_MY] = hsum(a_my); G[G_CA] = hsum(a_ca); G[G_CB] = hsum(a_cb); G[G_CC] = hsum(a_cc);
+        G[G_Z] = hsum(a_z);
+        if (MAP) { G[G_OP] = hsum(a_op); G[G_R] = hsum(a_r); G[G_G] = hsum(a_g); G[G_B] = hsum(a_b); }
       }
-      float* G = IGR + (int64_t)e * G_STRIDE;
-      G[G_MX] = hsum(a_mx); G[G_MY] = hsum(a_my); G[G_CA] = hsum(a_ca); G[G_CB] = hsum(a_cb); G[G_CC] = hsum(a_cc);
-      G[G_Z] = hsum(a_z);
-      if (MAP) { G[G_OP] = hsum(a_op); G[G_R] = hsum(a_r); G[G_G] = hsum(a_g); G[G_B] = hsum(a_b); }
-    }
+    };
+    bool any_live = false, any_dead = false;
+    for (int r = 0; r < TILE && y0 + r < cam.height; ++r) (live[r] ? any_live : any_dead) = true;
+    if (!any_live) continue;
+    if (any_dead && !MAP) walk(std::true_type{}); else walk(std::false_type{});
   }
   };
   if (need_map_grads) raster_backward(std::true_type{}); else raster_backward(std::false_type{});
