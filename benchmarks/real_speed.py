@@ -15,7 +15,12 @@ frame; ``map_wait``: the frame waited for the mapping thread; ``mapping_thread``
 mapping thread's own time per frame). The CPU kernel is built before the timing.
 ``max_frame_ms``: the longest frame after the
 first (the map's initialisation). ``excluded``: per class, the share of its (object,
-frame) sightings that were excluded.
+frame) sightings that were excluded; ``sightings``: per class, [excluded, seen] counts, the
+rates' numerators and denominators (a class seen in 5 frames moves its rate in steps of 20 %).
+``calibration_ms``: :func:`app.bench.machine.kernel_speed_ms` just before and after the run,
+the machine's speed at the time (a fixed kernel workload; the 2-core VMs ran the same code
+1.7x faster in one hour than in another): compare fps only between runs of similar
+calibration.
 """
 from __future__ import annotations
 
@@ -97,6 +102,7 @@ def run_mode(ds, frames, overrides: list[str], baseline: bool) -> dict:
         "threads": sorted(set(threads)),
         "fine_iterations_mean": round(statistics.fmean(fine_iters), 1),
         "excluded": {c: round(excl[c] / seen[c], 3) for c in sorted(seen)} if not baseline else {},
+        "sightings": {c: [excl[c], seen[c]] for c in sorted(seen)} if not baseline else {},
     }
 
 
@@ -116,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"real_speed: no sequence at {args.path} (set GASSIDY_DATA or --path)", file=sys.stderr)
         return 2
     sys.path.insert(0, str(ROOT))
-    from app.bench.machine import cpu_model, git_info, machine_info
+    from app.bench.machine import cpu_model, git_info, kernel_speed_ms, machine_info
 
     ds, frames = load_frames(args.path, args.masks, args.width, args.height, args.frames, args.overrides)
     build_kernel()
@@ -124,7 +130,9 @@ def main(argv: list[str] | None = None) -> int:
           f"overrides {args.overrides or 'none'}", flush=True)
     records = []
     for baseline in {"both": (False, True), "gassidy": (False,), "baseline": (True,)}[args.mode]:
+        before = kernel_speed_ms()
         rec = run_mode(ds, frames, args.overrides, baseline)
+        rec["calibration_ms"] = [before, kernel_speed_ms()]
         records.append(rec)
         print(json.dumps(rec), flush=True)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

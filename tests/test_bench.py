@@ -202,3 +202,20 @@ def test_real_suite_names_the_shared_slices_with_published_references():
     ref = reference_for("bonn/crowd")
     assert ref["others_ate_cm"]["DynaSLAM"] == 1.6 and ref["ate"] == {}
     assert reference_for("tum/fr1_rpy")["others_ate_cm"]["ORB-SLAM3"] == 2.2
+
+
+def test_kernel_speed_calibration_times_the_kernel_and_says_none_without_it(monkeypatch):
+    from app.bench import machine
+    from gassidy_core.render import cpu as cpu_ext
+
+    if not cpu_ext.available():
+        pytest.skip("the C++ CPU rasterizer could not be built here (no compiler?)")
+    one = machine.kernel_speed_ms(n=2000, iters=5)
+    big = machine.kernel_speed_ms(n=20000, iters=5)
+    assert one is not None and 0 < one < big      # it measures work: 10x the Gaussians cost more
+
+    def broken():
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr("gassidy_core.render.cpu_backend.load_extension", broken)
+    assert machine.kernel_speed_ms(iters=1) is None

@@ -11,7 +11,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
-__all__ = ["cpu_model", "machine_info", "git_info"]
+__all__ = ["cpu_model", "machine_info", "git_info", "kernel_speed_ms"]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -66,6 +66,49 @@ def machine_info(render_backend: str = "auto") -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - the report still says what it could not find
         info["render_backend"] = f"unknown ({type(exc).__name__}: {exc})"
     return info
+
+
+def kernel_speed_ms(n: int = 13000, threads: int = 2, iters: int = 40) -> float | None:
+    """How fast this machine is right now: the median ms of one tracking-style iteration
+    (the CPU kernel's forward and pose-only backward) on a fixed seeded scene of ``n``
+    Gaussians at 160x120 on ``threads`` threads, the crowd slice's map size and tracking
+    resolution. The 2-core VMs this project is measured on ran the same code 1.7x faster
+    in one hour than in another, so speed records carry this figure, taken before and
+    after the run: fps compare only between runs of similar calibration. None without the
+    kernel."""
+    import statistics
+    import time
+
+    import torch
+
+    from gassidy_core.camera import Intrinsics
+    from gassidy_core.render.cpu_backend import PoseOnlyRender, world_table
+    from gassidy_core.render.model import RenderSettings
+    from gassidy_core.slam.threads import thread_team
+
+    try:
+        intr = Intrinsics(fx=133.9, fy=134.8, cx=80.0, cy=61.9, width=160, height=120)
+        g = torch.Generator().manual_seed(0)
+        z = 1.5 + 2.5 * torch.rand(n, generator=g)
+        u, v = torch.rand(n, generator=g) * intr.width, torch.rand(n, generator=g) * intr.height
+        params = (torch.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], 1),
+                  torch.randn(n, 4, generator=g), -4.2 + 0.35 * torch.randn(n, 3, generator=g),
+                  torch.rand(n, 3, generator=g), 0.5 * torch.randn(n, generator=g) + 0.5)
+        params = tuple(t.contiguous() for t in params)
+        grads = (torch.randn(120, 160, 3, generator=g), torch.randn(120, 160, generator=g),
+                 torch.randn(120, 160, generator=g))
+        world, view = world_table(params), torch.eye(4)
+        times = []
+        with thread_team(threads):
+            for k in range(iters + 5):
+                t0 = time.perf_counter()
+                r = PoseOnlyRender(params, view, intr, RenderSettings(), world=world, counts=False)
+                r.viewmat_gradient(*grads)
+                if k >= 5:
+                    times.append((time.perf_counter() - t0) * 1e3)
+        return round(statistics.median(times), 3)
+    except RuntimeError:   # no kernel on this machine
+        return None
 
 
 def _memory_gb() -> float | None:
