@@ -611,10 +611,12 @@ std::vector<torch::Tensor> backward(torch::Tensor means, torch::Tensor quats, to
     // object's pixels; the fine phase: the excluded ones') adds exact zeros to every sum,
     // and its transmittance and colour walk serve only itself: a row of such pixels is
     // skipped, and the walk starts at the last contributor of a pixel that has a gradient.
-    // The same sums: on crowd frames the pose gradient came out bit for bit, the map's
-    // to float rounding (the skipping walk is compiled apart and may contract its
-    // arithmetic differently). Pose-only backward, crowd frame 140 at 160x120 (38 % of
-    // the pixels in objects, coarse phase): 2.39 -> 2.09 ms; with every pixel read, the same.
+    // The same sums to float rounding: the skipping walk is compiled apart and may
+    // contract its arithmetic differently (on crowd frames the pose gradient differed from
+    // the full walk's in the last bit on some calls). Pose-only backward, crowd frame 140
+    // at 160x120 (38 % of the pixels in objects, coarse phase): 2.39 -> 2.09 ms; with
+    // every pixel read, the same. The map's backward (MAP) always takes the full walk, so
+    // mapping is what it was bit for bit.
     bool live[TILE];
     int max_last = 0;
     for (int r = 0; r < TILE; ++r) {
