@@ -19,7 +19,7 @@ frame) sightings that were excluded; ``sightings``: per class, [excluded, seen] 
 rates' numerators and denominators (a class seen in 5 frames moves its rate in steps of 20 %).
 ``calibration_ms``: :func:`app.bench.machine.kernel_speed_ms` just before and after the run,
 the machine's speed at the time (a fixed kernel workload; the 2-core VMs ran the same code
-1.7x faster in one hour than in another): compare fps only between runs of similar
+up to twice as fast in one hour as in another): compare fps only between runs of similar
 calibration.
 """
 from __future__ import annotations

@@ -54,7 +54,8 @@ class TensorAdam:
 
     def __init__(self, groups: list[tuple[Tensor, float]]):
         self.groups = [(p, float(lr)) for p, lr in groups]
-        self._state: dict[int, tuple[Tensor, Tensor, list[int]]] = {}
+        self._moments: dict[int, tuple[Tensor, Tensor]] = {}   # group -> (exp_avg, exp_avg_sq)
+        self._steps = [0] * len(self.groups)                    # each group's steps taken
 
     def zero_grad(self) -> None:
         for p, _ in self.groups:
@@ -65,14 +66,15 @@ class TensorAdam:
         for k, (p, lr) in enumerate(self.groups):
             if p.grad is None:
                 continue
-            if k not in self._state:
-                self._state[k] = (torch.zeros_like(p, memory_format=torch.preserve_format),
-                                  torch.zeros_like(p, memory_format=torch.preserve_format), [0])
-            exp_avg, exp_avg_sq, count = self._state[k]
-            count[0] += 1
+            if k not in self._moments:
+                self._moments[k] = (torch.zeros_like(p, memory_format=torch.preserve_format),
+                                    torch.zeros_like(p, memory_format=torch.preserve_format))
+            exp_avg, exp_avg_sq = self._moments[k]
+            self._steps[k] += 1
+            t = self._steps[k]
             grad = p.grad
             exp_avg.lerp_(grad, 1 - BETA1)
             exp_avg_sq.mul_(BETA2).addcmul_(grad, grad, value=1 - BETA2)
-            step_size = lr / (1 - BETA1 ** count[0])
-            denom = (exp_avg_sq.sqrt() / (1 - BETA2 ** count[0]) ** 0.5).add_(EPS)
+            step_size = lr / (1 - BETA1 ** t)
+            denom = (exp_avg_sq.sqrt() / (1 - BETA2 ** t) ** 0.5).add_(EPS)
             p.addcdiv_(exp_avg, denom, value=-step_size)
