@@ -25,14 +25,43 @@ N_FRAMES = 10
 TIMEOUT_MS = 120_000
 
 
-def wait_for(predicate, timeout_s: float = 120.0, what: str = "condition"):
+def wait_for(predicate, timeout_s: float = 120.0, what: str = "condition", viewer=None):
     deadline = time.time() + timeout_s
     while time.time() < deadline:
         value = predicate()
         if value:
             return value
         time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}"
+                         + (f"; {server_state(viewer)}" if viewer is not None else ""))
+
+
+def server_state(viewer) -> str:
+    """What the server side was doing: for the message of a failed wait on the page (a
+    stalled run and a page that stopped updating look the same from the page)."""
+    import sys
+    import threading
+    import traceback
+
+    names = {t.ident: t.name for t in threading.enumerate()}
+    stacks = "\n".join(f"--- thread {names.get(ident, ident)}\n" + "".join(traceback.format_stack(frame)[-6:])
+                       for ident, frame in sys._current_frames().items())
+    return (f"server: {viewer.history.n_processed} frames processed, running={viewer.session.running}, "
+            f"paused={viewer.session.control.paused}, error={viewer.session.error!r}, "
+            f"clients={len(viewer.server.get_clients())}, status={viewer.panels.status.content!r}\n{stacks}")
+
+
+def page_shows(page, viewer, text, timeout_ms: int = TIMEOUT_MS) -> None:
+    """Wait until the page shows ``text`` (a string, exact, or a pattern); on a timeout the
+    error says what the server side was doing."""
+    from playwright.sync_api import TimeoutError as PageTimeout
+
+    locator = page.get_by_text(text, exact=True) if isinstance(text, str) else page.get_by_text(text)
+    try:
+        locator.first.wait_for(timeout=timeout_ms)
+    except PageTimeout as exc:
+        raise AssertionError(f"the page did not show {text!r} within {timeout_ms / 1000:.0f} s; "
+                             f"{server_state(viewer)}") from exc
 
 
 def input_next_to(page, label: str):
@@ -60,19 +89,19 @@ def test_viewer_in_headless_chromium(tmp_path):
             other = browser.new_page(viewport={"width": 800, "height": 600})
             page.goto(url)
             other.goto(url)
-            wait_for(lambda: len(viewer.server.get_clients()) == 2, 60, "two connected clients")
-            page.get_by_text("paused", exact=True).wait_for(timeout=TIMEOUT_MS)
+            wait_for(lambda: len(viewer.server.get_clients()) == 2, 60, "two connected clients", viewer)
+            page_shows(page, viewer, "paused")
 
             # Two frames through the page's Step button.
             step = page.get_by_role("button", name="Step one frame")
             step.click()
-            page.get_by_text(re.compile(r"frame 1 / 10")).wait_for(timeout=TIMEOUT_MS)
+            page_shows(page, viewer, re.compile(r"frame 1 / 10"))
             step.click()
-            page.get_by_text(re.compile(r"frame 2 / 10")).wait_for(timeout=TIMEOUT_MS)
+            page_shows(page, viewer, re.compile(r"frame 2 / 10"))
 
             # The θ control, the decisions table and the loss-flow plot are on the page.
             assert page.locator("label", has_text="θ (dynamic threshold)").count() == 1
-            page.get_by_text("P(dyn)").wait_for(timeout=TIMEOUT_MS)
+            page_shows(page, viewer, re.compile(r"P\(dyn\)"))
             assert page.locator("table").filter(has_text="person").count() >= 1
             assert page.locator(".uplot canvas").count() >= 1
             n_series = page.evaluate(
@@ -83,19 +112,23 @@ def test_viewer_in_headless_chromium(tmp_path):
             theta_box = input_next_to(page, "θ (dynamic threshold)")
             theta_box.fill("0.95")
             theta_box.press("Enter")
-            wait_for(lambda: viewer.session.current_config().dynamics.theta == 0.95, 30, "θ = 0.95 on the server")
+            wait_for(lambda: viewer.session.current_config().dynamics.theta == 0.95, 30, "θ = 0.95 on the server", viewer)
 
             # An out-of-range value is refused, visibly, and not applied.
             lo_box = input_next_to(page, "λ_lo")
             lo_box.fill("0.99")
             lo_box.press("Enter")
-            page.get_by_text(re.compile("refused.*lambda_lo")).first.wait_for(timeout=TIMEOUT_MS)
+            page_shows(page, viewer, re.compile("refused.*lambda_lo"))
             assert viewer.session.current_config().loss.lambda_lo == 0.88
 
+            # Resume, then close the other tab while the remaining frames run. The wait is on
+            # the server's own state, not on a passing "frame k / 10" on the page: a fast
+            # machine can run past any one frame between two of Playwright's polls.
             page.get_by_role("button", name="Resume").click()
-            page.get_by_text(re.compile(r"frame [4-9] / 10")).first.wait_for(timeout=TIMEOUT_MS)
+            wait_for(lambda: not viewer.session.control.paused, 30, "the run to resume", viewer)
             other.close()                                        # a tab closed mid-run
-            page.get_by_text("finished", exact=True).wait_for(timeout=TIMEOUT_MS)
+            page_shows(page, viewer, "finished")
+            page_shows(page, viewer, re.compile(r"frame 10 / 10"))
             assert not viewer.session.running and viewer.session.error is None
             time.sleep(1.0)  # let the last map upload and images reach the page
             page.screenshot(path=str(tmp_path / "viewer.png"))
@@ -151,7 +184,7 @@ def test_viewer_on_the_real_crowd_slice(tmp_path, monkeypatch):
         with chromium() as browser:
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.goto(f"http://127.0.0.1:{viewer.port}")
-            page.get_by_text("finished", exact=True).wait_for(timeout=TIMEOUT_MS)
+            page_shows(page, viewer, "finished")
             time.sleep(1.0)                                   # the last images and table reach the page
             assert viewer.session.error is None
             people = page.locator("table tr").filter(has_text="person")

@@ -552,6 +552,7 @@ def live_run(tmp_path_factory):
     viewer = build_viewer(args)
     viewer.start()
     viewer.session.join(180)
+    assert not viewer.session.running, "the 5-frame run did not end within 180 s"
     viewer.flush()
     yield viewer, out
     viewer.close()
