@@ -1,7 +1,7 @@
 """End to end on synthetic sequences with exact poses and moving-object labels.
 
 Settings as in the README's measurements (benchmarks/slam.py): 60 frames at 160x120,
-tracking at full processing size, a keyframe at least every 5 frames. About 100 s per
+tracking at full processing size, a keyframe at least every 5 frames. One to two minutes per
 run on two cores; each sequence runs once per module.
 """
 from __future__ import annotations
@@ -15,7 +15,9 @@ from gassidy_core.eval.trajectory import Trajectory, compute_ate
 from gassidy_core.slam.system import SlamSystem
 
 SETTINGS = ["keyframes.max_gap=5", "tracking.resolution_scale=1.0"]
-SPEC_SEEDING = ["mapping.seed_explained=true", "mapping.threaded=false", "slam.threads=1"]
+# Every core: tracking and mapping give the same result on any thread count (tested in
+# test_map_worker.py); on one thread this pair of runs took 1.5x as long.
+SPEC_SEEDING = ["mapping.seed_explained=true", "mapping.threaded=false"]
 
 
 def run(variant: str, baseline: bool = False, frames: int = 60, sets: list[str] = ()):
@@ -59,9 +61,9 @@ def walking_baseline_spec_seeding():
 def test_walking_beats_the_static_baseline(walking_spec_seeding, walking_baseline_spec_seeding):
     """One distant walker covers 7 % of the view, so the baseline is hurt only a little.
     With SPEC section 5's seeding (every keyframe seeds all usable pixels) and sequential
-    mapping: Gassidy 1.25 cm, baseline 1.47 cm (one thread; with the warm-started fine
-    phase of speed round 4; 1.40 vs 1.49 before it, 1.35 vs 1.51 before the fused tracking
-    loss and the joint probation fit). With the default seeding (only where the map lacks
+    mapping: Gassidy 1.04 cm, baseline 1.49 cm (round 8's code, the same on one thread and
+    on two; 1.25 vs 1.47 in speed round 4, 1.40 vs 1.49 before the warm-started fine phase,
+    1.35 vs 1.51 before the fused tracking loss and the joint probation fit). With the default seeding (only where the map lacks
     the surface or its colour, chosen on the real crowd slice) 1.49 vs 1.73 cm (the two
     were level, 1.90 vs 1.75, before round 4).
     The hard synthetic scene and the real crowd slice carry the claim."""
