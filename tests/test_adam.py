@@ -15,6 +15,7 @@ def test_tensor_adam_is_torch_adam_bit_for_bit_with_groups_missing_grads_and_fro
     shapes, rates = [(50, 3), (50, 4), (50,)], [1e-4, 2.5e-3, 0.05]
     ours = [torch.randn(s, generator=gen) for s in shapes]
     ref = [t.clone() for t in ours]
+    initial = [t.clone() for t in ours]
     mine = TensorAdam(list(zip(ours, rates)))
     theirs = torch.optim.Adam([{"params": [t], "lr": r} for t, r in zip(ref, rates)])
     frozen = torch.arange(50) % 7 == 0
@@ -29,9 +30,9 @@ def test_tensor_adam_is_torch_adam_bit_for_bit_with_groups_missing_grads_and_fro
             a.grad, b.grad = g.clone(), g.clone()
         mine.step()
         theirs.step()
-    for a, b, start in zip(ours, ref, [torch.randn(s, generator=torch.Generator().manual_seed(3)) for s in shapes]):
+    for a, b in zip(ours, ref):
         assert torch.equal(a, b)
-    assert not torch.equal(ours[0][~frozen], start[~frozen])
+    assert not torch.equal(ours[0][~frozen], initial[0][~frozen])
 
 
 def test_a_slam_run_does_not_import_torch_dynamo():
