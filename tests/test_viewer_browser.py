@@ -51,12 +51,12 @@ def server_state(viewer) -> str:
             f"clients={len(viewer.server.get_clients())}, status={viewer.panels.status.content!r}\n{stacks}")
 
 
-def page_shows(page, viewer, text, timeout_ms: int = TIMEOUT_MS) -> None:
-    """Wait until the page shows ``text`` (a string, exact, or a pattern); on a timeout the
-    error says what the server side was doing."""
+def page_shows(page, viewer, text, exact: bool = False, timeout_ms: int = TIMEOUT_MS) -> None:
+    """Wait until the page shows ``text`` (Playwright's ``get_by_text``: a string or a
+    pattern); on a timeout the error says what the server side was doing."""
     from playwright.sync_api import TimeoutError as PageTimeout
 
-    locator = page.get_by_text(text, exact=True) if isinstance(text, str) else page.get_by_text(text)
+    locator = page.get_by_text(text, exact=exact)
     try:
         locator.first.wait_for(timeout=timeout_ms)
     except PageTimeout as exc:
@@ -90,7 +90,7 @@ def test_viewer_in_headless_chromium(tmp_path):
             page.goto(url)
             other.goto(url)
             wait_for(lambda: len(viewer.server.get_clients()) == 2, 60, "two connected clients", viewer)
-            page_shows(page, viewer, "paused")
+            page_shows(page, viewer, "paused", exact=True)
 
             # Two frames through the page's Step button.
             step = page.get_by_role("button", name="Step one frame")
@@ -101,7 +101,7 @@ def test_viewer_in_headless_chromium(tmp_path):
 
             # The θ control, the decisions table and the loss-flow plot are on the page.
             assert page.locator("label", has_text="θ (dynamic threshold)").count() == 1
-            page_shows(page, viewer, re.compile(r"P\(dyn\)"))
+            page_shows(page, viewer, "P(dyn)")
             assert page.locator("table").filter(has_text="person").count() >= 1
             assert page.locator(".uplot canvas").count() >= 1
             n_series = page.evaluate(
@@ -127,7 +127,7 @@ def test_viewer_in_headless_chromium(tmp_path):
             page.get_by_role("button", name="Resume").click()
             wait_for(lambda: not viewer.session.control.paused, 30, "the run to resume", viewer)
             other.close()                                        # a tab closed mid-run
-            page_shows(page, viewer, "finished")
+            page_shows(page, viewer, "finished", exact=True)
             page_shows(page, viewer, re.compile(r"frame 10 / 10"))
             assert not viewer.session.running and viewer.session.error is None
             time.sleep(1.0)  # let the last map upload and images reach the page
@@ -184,7 +184,7 @@ def test_viewer_on_the_real_crowd_slice(tmp_path, monkeypatch):
         with chromium() as browser:
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.goto(f"http://127.0.0.1:{viewer.port}")
-            page_shows(page, viewer, "finished")
+            page_shows(page, viewer, "finished", exact=True)
             time.sleep(1.0)                                   # the last images and table reach the page
             assert viewer.session.error is None
             people = page.locator("table tr").filter(has_text="person")
