@@ -259,6 +259,33 @@ def test_the_cache_is_made_once_reused_and_made_again_when_the_model_changes(env
     assert not [p for p in seq.iterdir() if p.name.startswith(".masks-")]   # no leftovers
 
 
+def test_a_cache_made_by_another_association_is_made_again(env, fake_model, seq):
+    """The record of a model whose ids come from the association names its version and
+    parameters; a record without them (made before they were recorded) or with others is
+    stale."""
+    from gassidy_core.segmentation.association import ASSOCIATION_VERSION
+
+    auto.choose_segmenter(open_seq(seq, 3))
+    assert len(fake_model.calls) == 3
+    path = seq / "masks" / RECORD_FILE
+    rec = json.loads(path.read_text())
+    assert rec["options"]["association"]["version"] == ASSOCIATION_VERSION
+    assert auto.choose_segmenter(open_seq(seq, 3))[1].kind == "cache" and len(fake_model.calls) == 3
+    del rec["options"]["association"]                    # as an earlier association wrote it
+    path.write_text(json.dumps(rec))
+    assert auto.choose_segmenter(open_seq(seq, 3))[1].kind == "cache"
+    assert len(fake_model.calls) == 6 and "association" in read_record(seq / "masks")["options"]
+    rec = json.loads(path.read_text())
+    rec["options"]["association"]["version"] = ASSOCIATION_VERSION - 1
+    path.write_text(json.dumps(rec))
+    auto.choose_segmenter(open_seq(seq, 3))
+    assert len(fake_model.calls) == 9
+    # Other association parameters: made again too.
+    auto.choose_segmenter(open_seq(seq, 3), max_age=10)
+    assert len(fake_model.calls) == 12
+    assert read_record(seq / "masks")["options"]["association"]["max_age"] == 10
+
+
 def test_an_interrupted_pass_leaves_nothing_that_looks_complete(env, fake_model, seq):
     fake_model.fail_at = 2
     segmenter, choice = auto.choose_segmenter(open_seq(seq, 4))

@@ -188,11 +188,16 @@ def test_new_object_after_max_age_gets_fresh_id():
     assert next(o for o in out if o.class_name == "chair").id == b.id
 
 
-def test_class_mismatch_prevents_matching():
+def test_class_mismatch_needs_a_higher_iou():
+    # Another class matches only at cross_class_iou (0.5), the same class at 0.3.
     assoc = MaskAssociator()
     (a,) = assoc.update(raw(("person", box(10, 10, 30, 30))))
-    (b,) = assoc.update(raw(("chair", box(10, 10, 30, 30))))
+    (b,) = assoc.update(raw(("chair", box(18, 10, 38, 30))))  # IoU 240/560 = 0.43
     assert b.id != a.id
+    assoc = MaskAssociator()
+    (a,) = assoc.update(raw(("person", box(10, 10, 30, 30))))
+    (b,) = assoc.update(raw(("person", box(18, 10, 38, 30))))
+    assert b.id == a.id
 
 
 def test_low_iou_not_matched():

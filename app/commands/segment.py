@@ -133,7 +133,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--conf", type=float, default=0.25, help="detection confidence threshold (default 0.25)")
     p.add_argument("--iou", type=float, default=0.45, help="NMS IoU threshold (default 0.45)")
     p.add_argument("--threads", type=int, default=2, help="LiteRT interpreter threads (default 2)")
-    p.add_argument("--max-age", type=int, default=30, help="frames an unseen object stays matchable (default 30)")
+    p.add_argument("--max-age", type=int, default=None,
+                   help="frames an unseen object keeps its id (*.tflite models; default 30, about 1 s at 30 Hz)")
     p.add_argument("--limit", type=int, default=0, help="process only the first N frames (default all)")
     p.add_argument("--overwrite", action="store_true", help="replace the mask files already in --out")
     p.set_defaults(func=run)

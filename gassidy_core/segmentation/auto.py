@@ -23,7 +23,7 @@ from typing import Any
 
 from gassidy_core.errors import GassidyError
 from gassidy_core.segmentation.base import Segmenter
-from gassidy_core.segmentation.factory import make_segmenter, parse_classes
+from gassidy_core.segmentation.factory import association_options, make_segmenter, parse_classes
 from gassidy_core.segmentation.mask_cache import (
     build_cache,
     cache_covers,
@@ -51,7 +51,9 @@ AUTO = "auto"
 NONE_NAMES = ("none", "off")
 MASKS_DIR = "masks"
 #: Options that change the masks a model writes (recorded with a cache); threads and
-#: device only change the speed.
+#: device only change the speed. A model whose ids come from the frame-to-frame
+#: association also records the association's version and parameters ("association",
+#: see factory.association_options): a cache made by another association is made again.
 _MASK_OPTIONS = ("classes", "conf", "iou", "assoc_iou", "max_age", "tracker")
 
 
@@ -98,6 +100,12 @@ def _mask_options(options: dict[str, Any]) -> dict[str, Any]:
     if "classes" in out:
         out["classes"] = parse_classes(out["classes"])
     return out
+
+
+def _record_options(model: Path, mask_opts: dict[str, Any], options: dict[str, Any]) -> dict[str, Any]:
+    """The options a cache of ``model``'s masks records and is checked against."""
+    assoc = association_options(str(model), **options)
+    return mask_opts if assoc is None else {**mask_opts, "association": assoc}
 
 
 def choose_segmenter(dataset: Any, masks: str | Path | None = None, seg_model: str | None = None, *,
@@ -158,7 +166,8 @@ def _auto(dataset, root: Path, resize: bool, wanted: bool, progress, progress_ba
 
     for path in search.candidates:                       # 1. masks a model found now made already
         ident = model_identity(path)
-        hit = next((c for c in caches if cache_covers(c, stems, ident, mask_opts)), None)
+        opts = _record_options(path, mask_opts, options)
+        hit = next((c for c in caches if cache_covers(c, stems, ident, opts)), None)
         if hit is not None:
             return reader(hit, f"masks of {path.name} from {hit}")
     if not wanted:                                       # what exists is used, no pass is run
@@ -197,8 +206,8 @@ def _make_cache(dataset, root: Path, path: Path, items: list[RgbItem], mask_opts
     where = "" if target == root / MASKS_DIR else f" (the sequence folder {root} is read-only)"
     log.info("segmenting %d frames of %s with %s into %s%s", len(items), dataset.name, path, target, where)
     try:
-        build_cache(target, seg, items, model_identity(path), mask_opts, progress=progress,
-                    progress_bar=progress_bar, label=f"segmenting {dataset.name}")
+        build_cache(target, seg, items, model_identity(path), _record_options(path, mask_opts, options),
+                    progress=progress, progress_bar=progress_bar, label=f"segmenting {dataset.name}")
     except GassidyError as exc:
         reasons.append(f"{path} failed on {dataset.name} ({exc})")
         return None

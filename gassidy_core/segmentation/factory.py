@@ -27,8 +27,8 @@ def make_segmenter(
     conf: float = 0.25,
     iou: float = 0.45,
     threads: int = 2,
-    assoc_iou: float = 0.3,
-    max_age: int = 30,
+    assoc_iou: float | None = None,
+    max_age: int | None = None,
     tracker: str = "bytetrack.yaml",
     device: str | None = None,
     resize_masks: bool = False,
@@ -36,7 +36,8 @@ def make_segmenter(
     """The segmenter for ``--seg-model`` / ``--masks`` (None when neither is given).
 
     ``*.tflite`` -> LiteRT YOLO-seg wrapped in IoU+class association (``assoc_iou``,
-    ``max_age``); ``*.pt`` / ``*.onnx`` -> Ultralytics YOLO-seg with its tracker; a folder
+    ``max_age``; None: the association's defaults, see ``association_options``);
+    ``*.pt`` / ``*.onnx`` -> Ultralytics YOLO-seg with its tracker; a folder
     (``masks_dir``, or a folder given as ``seg_model``) -> the mask folder reader;
     ``"ground_truth"`` / ``"gt"`` -> the synthetic scene's exact instances (a folder of that
     name is then given as ``./gt``).
@@ -65,7 +66,7 @@ def make_segmenter(
         from gassidy_core.segmentation.litert_yolo import LiteRTYoloSegmenter
 
         inner = LiteRTYoloSegmenter(path, classes=names, conf=conf, iou=iou, threads=threads)
-        return TrackingSegmenter(inner, iou_threshold=assoc_iou, max_age=max_age)
+        return TrackingSegmenter(inner, **_association_kwargs(assoc_iou, max_age))
     if suffix in (".pt", ".onnx"):
         from gassidy_core.segmentation.ultralytics_yolo import UltralyticsYoloSegmenter
 
@@ -76,3 +77,26 @@ def make_segmenter(
         f"segmentation model {path}: unknown kind {suffix or '(no extension)'!r}; expected a "
         "*.tflite (LiteRT), *.pt / *.onnx (Ultralytics) file or a mask folder"
     )
+
+
+def _association_kwargs(assoc_iou: float | None, max_age: int | None) -> dict:
+    kw: dict = {}
+    if assoc_iou is not None:
+        kw["iou_threshold"] = float(assoc_iou)
+    if max_age is not None:
+        kw["max_age"] = int(max_age)
+    return kw
+
+
+def association_options(seg_model: str | None, *, assoc_iou: float | None = None,
+                        max_age: int | None = None, **_ignored) -> dict | None:
+    """What decides the persistent ids of the segmenter ``make_segmenter`` builds for
+    ``seg_model`` with these options: the association's version and parameters
+    (``MaskAssociator.options()``) for a model wrapped in it (``*.tflite``), None for the
+    others (a model with its own tracker, a mask folder, ground truth). The mask cache
+    records it, so masks made by another association are made again."""
+    if not seg_model or Path(str(seg_model)).suffix.lower() != ".tflite":
+        return None
+    from gassidy_core.segmentation.association import MaskAssociator
+
+    return MaskAssociator(**_association_kwargs(assoc_iou, max_age)).options()

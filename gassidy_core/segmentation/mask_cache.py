@@ -6,10 +6,14 @@ of the user's), else ``<cache>/masks/<folder name>-<hash of its absolute path>/`
 models.py for ``<cache>``): downloaded datasets are often on read-only storage.
 
 Validity. ``cache.json`` beside the masks records the model (absolute path, size,
-modification time), the segmenter options and the rgb stems segmented. A cache is reused
-when model and options match and its stems cover the frames a run needs; otherwise it
-is made again. It is written into a temporary folder next to the target, ``cache.json``
-last, and renamed into place, so an interrupted pass never looks complete.
+modification time), the segmenter options and the rgb stems segmented. For a model whose
+persistent ids come from the frame-to-frame association (association.py), the options
+hold its version and parameters under ``"association"`` (auto.py), so a cache made by an
+earlier association (a record without that entry, or with another one) no longer
+matches. A cache is reused when model and options match and its stems cover the frames a
+run needs; otherwise it is made again. It is written into a temporary folder next to the
+target, ``cache.json`` last, and renamed into place, so an interrupted pass never looks
+complete.
 """
 from __future__ import annotations
 

@@ -99,10 +99,11 @@ class SegmentStats:
 def segment_images(segmenter: Segmenter, items: Sequence[RgbItem] | Iterable[RgbItem], out: Path, *,
                    on_frame: FrameCallback | None = None, skip_unreadable: bool = False) -> SegmentStats:
     """Run ``segmenter`` over ``items`` in order (its persistent ids follow that order) and
-    write ``out/<stem>.png`` + ``out/instances.json``. The segmenter is not closed here:
-    its owner does that. Errors of the segmenter propagate, and so do unreadable images
-    unless ``skip_unreadable`` (then the image gets no mask, one warning each: the run
-    that reads the frame reports it in its own place). What was written before an error
+    write ``out/<stem>.png`` + ``out/instances.json`` (an id's class: the last one the
+    segmenter gave it; the association's is its track's majority class). The segmenter
+    is not closed here: its owner does that. Errors of the segmenter propagate, and so
+    do unreadable images unless ``skip_unreadable`` (then the image gets no mask, one
+    warning each: the run that reads the frame reports it in its own place). What was written before an error
     stays (callers that need all-or-nothing write into a temporary folder)."""
     items = list(items)
     stats = SegmentStats()
@@ -119,6 +120,11 @@ def segment_images(segmenter: Segmenter, items: Sequence[RgbItem] | Iterable[Rgb
             instances = segmenter.segment(frame)
             stats.seconds.append(time.perf_counter() - t0)
             stats.n_instances += len(instances)
+            # An id's class may change with what its segmenter learns (the association
+            # reports its track's majority class): the folder keeps the latest.
+            for inst in instances:
+                if int(inst.id) in writer.classes:
+                    writer.classes[int(inst.id)] = inst.class_name
             writer.write(frame.stem, instances, shape=frame.rgb.shape[:2])
             stats.n_frames += 1
             if on_frame is not None:
