@@ -82,6 +82,10 @@ def test_report_numbers_equal_each_runs_metrics_json(bench):
             assert run["decisions"] is None
         else:
             assert run["decisions"] == {k: v for k, v in m["decisions"].items() if k != "per_frame"}
+        if isinstance(m["motion_labels"], dict):
+            assert run["motion_labels"] == {k: v for k, v in m["motion_labels"].items() if k != "per_frame"}
+        else:
+            assert run["motion_labels"] == m["motion_labels"]
         assert cells[rmse_col] == f"{m['trajectory']['ate_rmse_cm']:.2f}"
         assert cells[std_col] == f"{m['trajectory']['ate_std_cm']:.2f}"
         assert f"| {m['speed']['fps']:.3f} |" in md
@@ -192,16 +196,62 @@ def test_published_numbers_match_the_papers_tables():
     assert reference_for("bonn/person_tracking") == reference_for("bonn/ps_track")
 
 
-def test_real_suite_names_the_shared_slices_with_published_references():
-    """`--suite real` is the two real slices; their rows carry other systems' published
-    whole-sequence ATE as reference columns (and `all` does not pull them in)."""
+def test_real_suite_names_the_shared_slices_with_published_references(tmp_path):
+    """`--suite real` is the three real slices, crowd_420 by its short name; their rows
+    carry other systems' published whole-sequence ATE as reference columns (and `all` does
+    not pull them in). crowd_420 is no download."""
     from app.bench.suites import _candidates
+    from gassidy_core.data.registry import SEQUENCES, resolve, sequence_folder
 
-    assert SUITES["real"] == ("bonn/crowd", "tum/fr1_rpy")
-    assert "bonn/crowd" not in _candidates("all")
+    assert SUITES["real"] == ("bonn/crowd", "bonn/crowd_420", "tum/fr1_rpy")
+    assert "bonn/crowd" not in _candidates("all") and "bonn/crowd_420" not in _candidates("all")
     ref = reference_for("bonn/crowd")
     assert ref["others_ate_cm"]["DynaSLAM"] == 1.6 and ref["ate"] == {}
+    assert reference_for("bonn/crowd_420")["others_ate_cm"] == ref["others_ate_cm"]
     assert reference_for("tum/fr1_rpy")["others_ate_cm"]["ORB-SLAM3"] == 2.2
+    # the short name opens the sliced folder, flat or under bonn/; it is not a download
+    (tmp_path / "bonn" / "rgbd_bonn_crowd_420").mkdir(parents=True)
+    assert resolve("bonn/crowd_420", tmp_path) == tmp_path / "bonn" / "rgbd_bonn_crowd_420"
+    assert sequence_folder("bonn/crowd_420") is None and "bonn/crowd_420" not in SEQUENCES
+    sel = select("real", str(tmp_path / "none"))
+    assert "not downloadable" in dict(sel.skipped)["bonn/crowd_420"]
+
+
+def _real_run(ate: float, motion) -> dict:
+    return {"command": "gassidy run ...", "out_dir": "runs/x", "ok": True, "error": None, "returncode": 0,
+            "wall_s": 1.0, "frames": 30, "trajectory": {"ate_rmse_cm": ate, "ate_std_cm": 1.0}, "images": None,
+            "decisions": None, "decisions_note": "no labels", "motion_labels": motion, "speed": None,
+            "flags": {}, "config": None}
+
+
+def test_real_table_copies_the_label_scored_figures_of_each_run():
+    """One row per real slice: ATE of both modes and Gassidy's motion_labels figures as the
+    runs' metrics.json hold them; a run without labels gets dashes and its reason."""
+    from app.bench.report import build_report, render_markdown
+
+    motion = {"moving_people": {"pairs": 69, "share_excluded": 0.9130434782608695},
+              "standing_people": {"pairs": 12, "share_used": 0.25},
+              "furniture": {"pairs": 38, "share_excluded": 0.10526315789473684},
+              "ids_per_person": 1.5, "ids": {"person": {"ids": 6, "max_in_one_frame": 4, "ids_per_object": 1.5}},
+              "counts": {"pairs": 122, "labelled": 117}}
+    seqs = [{"sequence": "bonn/crowd_420", "kind": "bonn", "reference": {}, "plots": {},
+             "runs": {"gassidy": _real_run(8.05, motion), "baseline": _real_run(9.5, "no decisions to score")}},
+            {"sequence": "tum/fr1_rpy", "kind": "tum", "reference": {}, "plots": {},
+             "runs": {"gassidy": _real_run(1.25, "no labels: the run had no object masks"),
+                      "baseline": _real_run(1.5, "x")}},
+            {"sequence": "synthetic/walking", "kind": "synthetic", "reference": {}, "plots": {},
+             "runs": {"gassidy": _real_run(0.5, motion)}}]
+    report = build_report(command="gassidy bench --suite real", suite="real", settings={"name": "real"},
+                          machine={}, git={}, skipped=[], sequences=seqs, created="now", total_wall_s=1.0)
+    md = render_markdown(report)
+    assert "## Real sequences: decisions against motion from the ground truth" in md
+    row = next(line for line in md.splitlines() if line.startswith("| `bonn/crowd_420` | 30 | 8.05 | 9.50 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[4:] == ["91.3 (69)", "25.0 (12)", "10.5 (38)", "1.50 (6 / 4)", "117 / 122"]
+    row = next(line for line in md.splitlines() if line.startswith("| `tum/fr1_rpy` | 30 | 1.25 | 1.50 |"))
+    assert "— (—)" in row and "`tum/fr1_rpy`: no labels: the run had no object masks." in md
+    real = md[md.index("## Real sequences"):md.index("## Speed")]
+    assert "synthetic/walking" not in real
 
 
 def test_kernel_speed_calibration_times_the_kernel_and_says_none_without_it(monkeypatch):

@@ -79,12 +79,15 @@ MAP_QUALITY: dict[str, dict[str, PublishedMap]] = {
     },
 }
 
-# Other systems' published whole-sequence ATE RMSE (cm) on the sequences whose opening
-# seconds are the real slices in ../shared/data (its README lists them with the sources).
+# Other systems' published whole-sequence ATE RMSE (cm) on the sequences the real slices
+# in ../shared/data are cut from (its README lists them with the sources).
 # References only: those runs used every frame of the sequence; ours use the slice.
 OTHERS_ATE_CM: dict[str, dict[str, float]] = {
     "bonn/crowd": {"DynaSLAM": 1.6, "DDN-SLAM": 1.8, "YOLO-SLAM": 3.3, "ORB-SLAM2": 4.9, "ReFusion": 20.4,
                    "WildGS-SLAM (mono)": 1.5, "MonoGS (mono)": 11.3},
+    # later frames of the same recording: the same whole-sequence figures
+    "bonn/crowd_420": {"DynaSLAM": 1.6, "DDN-SLAM": 1.8, "YOLO-SLAM": 3.3, "ORB-SLAM2": 4.9, "ReFusion": 20.4,
+                       "WildGS-SLAM (mono)": 1.5, "MonoGS (mono)": 11.3},
     "tum/fr1_rpy": {"ADD-SLAM": 1.7, "DVO-SLAM": 2.0, "ORB-SLAM3": 2.2, "MonoGS": 2.6, "SplaTAM": 3.2,
                     "NICE-SLAM": 3.4},
 }

@@ -8,7 +8,10 @@ report.json, top level: ``schema``, ``created``, ``command``, ``suite``, ``setti
 (frames, overrides), ``machine``, ``git``, ``skipped`` [{sequence, reason}],
 ``sequences`` [{sequence, kind, reference, plots, runs: {gassidy, baseline}}] where each
 run is {command, out_dir, ok, error, returncode, wall_s, frames, trajectory, images,
-decisions, speed, flags, config}, and ``total_wall_s``.
+decisions, motion_labels, speed, flags, config}, and ``total_wall_s``. ``motion_labels``: the
+run's decisions scored against moving / still labels made from the ground truth
+(:mod:`gassidy_core.eval.motion_scores`), or the string saying why there are none; the
+real sequences' table shows its figures beside the ATE.
 """
 from __future__ import annotations
 
@@ -27,9 +30,10 @@ MODES = ("gassidy", "baseline")
 STAGES = ("coarse", "gmm", "fine", "mapping", "segmentation", "data_wait", "total")
 
 
-def _without_per_frame(d: Mapping[str, Any] | None) -> dict[str, Any] | None:
-    if d is None:
-        return None
+def _without_per_frame(d: Any) -> Any:
+    """A metrics block without its per-frame list (None and notes as they are)."""
+    if not isinstance(d, Mapping):
+        return d
     return {k: v for k, v in d.items() if k != "per_frame"}
 
 
@@ -60,6 +64,7 @@ def run_record(result: RunResult, base: Path) -> dict[str, Any]:
         "images": _without_per_frame(m.get("images")),
         "decisions": _without_per_frame(m.get("decisions")),
         "decisions_note": m.get("decisions_note"),
+        "motion_labels": _without_per_frame(m.get("motion_labels")),
         "speed": m.get("speed"),
         "flags": m.get("flags"),
         "config": config,
@@ -182,6 +187,38 @@ def _decision_table(seqs: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[
     return table, notes
 
 
+def _percent(share: Any) -> str:
+    return fmt_number(None if share is None else 100 * share, 1)
+
+
+def _real_table(seqs: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[str]]:
+    """Per real sequence: ATE of both modes beside Gassidy's decisions scored against the
+    moving / still labels made from the ground truth (each run's ``motion_labels``)."""
+    rows, notes = [], []
+    for s in seqs:
+        g, b = s["runs"].get("gassidy"), s["runs"].get("baseline")
+        ml = _get(g, "motion_labels")
+        if not isinstance(ml, Mapping):
+            notes.append(f"`{s['sequence']}`: {ml or 'no motion_labels in its metrics.json'}.")
+            ml = {}
+        mp, sp, fu = ml.get("moving_people") or {}, ml.get("standing_people") or {}, ml.get("furniture") or {}
+        counts = ml.get("counts") or {}
+        person = _get(ml, "ids", "person") or {}
+        rows.append([
+            f"`{s['sequence']}`", str(_get(g, "frames") or "—"),
+            fmt_number(_get(g, "trajectory", "ate_rmse_cm")), fmt_number(_get(b, "trajectory", "ate_rmse_cm")),
+            f"{_percent(mp.get('share_excluded'))} ({mp.get('pairs', '—')})",
+            f"{_percent(sp.get('share_used'))} ({sp.get('pairs', '—')})",
+            f"{_percent(fu.get('share_excluded'))} ({fu.get('pairs', '—')})",
+            f"{fmt_number(ml.get('ids_per_person'))} ({person.get('ids', '—')} / {person.get('max_in_one_frame', '—')})",
+            f"{counts.get('labelled', '—')} / {counts.get('pairs', '—')}",
+        ])
+    table = _table(["sequence", "frames", "Gassidy ATE RMSE", "baseline ATE RMSE", "moving people excluded % (pairs)",
+                    "standing people used % (pairs)", "furniture excluded % (pairs)",
+                    "ids per person (ids / most in a frame)", "labelled / all pairs"], rows)
+    return table, notes
+
+
 def _speed_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
     seen = {k for s in seqs for run in s["runs"].values() for k in (_get(run, "speed", "stages_ms") or {})}
     # the usual stages first, in pipeline order; any other stage a newer core reports after them
@@ -272,6 +309,20 @@ def render_markdown(r: Mapping[str, Any]) -> str:
     lines += table
     if dnotes:
         lines += ["", *(f"- {n}" for n in dnotes)]
+    real = [s for s in seqs if s.get("kind") != "synthetic"]
+    if real:
+        rtable, rnotes = _real_table(real)
+        lines += ["", "## Real sequences: decisions against motion from the ground truth", "",
+                  "Each (frame, object) of Gassidy's run labelled moving when the median world point of its mask "
+                  "(eroded, valid depth, ground-truth pose) moves faster than `speed_threshold_mps` over "
+                  "±`window_frames` frames (0.5 m/s and 3; both in each run's metrics.json, `motion_labels`); "
+                  "furniture classes always still. Moving people: share of "
+                  "moving (frame, person) pairs excluded, from each id's third frame in view; standing people: "
+                  "share of still pairs used; furniture: share of pairs excluded; ids per person: distinct person "
+                  "ids over the most people in one frame (1.00 = no id churn). ATE RMSE in cm.", ""]
+        lines += rtable
+        if rnotes:
+            lines += ["", *(f"- {n}" for n in rnotes)]
     lines += ["", "## Speed", "",
               "fps = processed frames / wall time of the frame loop; per stage the mean ms over the frames that "
               "ran it (their count in brackets; mapping runs on keyframes only).", ""]

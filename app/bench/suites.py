@@ -22,8 +22,9 @@ SUITES: dict[str, tuple[str, ...]] = {
     "tum": ("tum/walk_xyz", "tum/walk_half", "tum/walk_static", "tum/sit_half"),
     "bonn": ("bonn/balloon", "bonn/balloon2", "bonn/ps_track", "bonn/ps_track2", "bonn/mv_box2"),
     # The real slices in ../shared/data (GASSIDY_DATA=../shared/data): people walking close
-    # to a hand-held Kinect, and a static office under fast rotation.
-    "real": ("bonn/crowd", "tum/fr1_rpy"),
+    # to a hand-held Kinect (walking in after 2 s; walking across the first frame, two of
+    # them stopping a while), and a static office under fast rotation. Each its own row.
+    "real": ("bonn/crowd", "bonn/crowd_420", "tum/fr1_rpy"),
 }
 SUITE_NAMES = (*SUITES, "all")
 # "all" is the paper's tables and the synthetic scenes; the real slices are a suite of their own.
@@ -87,18 +88,22 @@ def _short_reason(name: str, data_root: str | None) -> str | None:
     from gassidy_core.data.registry import (
         BONN_DOWNLOAD_URL,
         SEQUENCES,
+        SLICE_SEQUENCES,
         TUM_DOWNLOAD_URL,
         default_data_root,
     )
 
-    folder = SEQUENCES.get(name)
+    folder = SEQUENCES.get(name) or SLICE_SEQUENCES.get(name)
     if folder is None:
         return None
     root = default_data_root(data_root)
     prefix = name.split("/", 1)[0]
+    where = (f"folder {folder} not found under the data root {root} (looked at {root / folder} and "
+             f"{root / prefix / folder}; set --data-root or $GASSIDY_DATA)")
+    if name in SLICE_SEQUENCES:
+        return f"{where}; it is a slice of an official recording, kept in ../shared/data (not downloadable)"
     url = BONN_DOWNLOAD_URL if prefix == "bonn" else TUM_DOWNLOAD_URL
-    return (f"folder {folder} not found under the data root {root} (looked at {root / folder} and "
-            f"{root / prefix / folder}; set --data-root or $GASSIDY_DATA); download: {url}")
+    return f"{where}; download: {url}"
 
 
 def _candidates(suite: str) -> list[str]:

@@ -30,13 +30,14 @@ def register(subparsers) -> argparse.ArgumentParser:
         description=(
             "Run every present sequence of a suite with Gassidy and with the static baseline and write "
             "OUT/report.md + OUT/report.json: ATE RMSE / Std beside the paper's published numbers, PSNR / SSIM / "
-            "LPIPS on all and static pixels, decision precision / recall, fps and time per stage, the machine, the "
+            "LPIPS on all and static pixels, decision precision / recall (and, on real sequences, the decisions "
+            "against moving / still labels made from the ground truth), fps and time per stage, the machine, the "
             "git commit and the config, trajectory and decision-timeline plots. Synthetic sequences are generated; "
             "TUM / BONN ones are used when found under the data root and skipped with the reason otherwise."),
     )
     p.add_argument("--suite", choices=SUITE_NAMES, default="synthetic",
                    help="synthetic (walking, moved_box, static; + crowd in the full run), tum (Table I), "
-                        "bonn (Table II), all (those three), or real (the BONN crowd and TUM fr1/rpy slices "
+                        "bonn (Table II), all (those three), or real (the BONN crowd, crowd_420 and TUM fr1/rpy slices "
                         "in ../shared/data, every frame at the dataset's default config; point --data-root or "
                         "GASSIDY_DATA there) (default: synthetic)")
     p.add_argument("--quick", action="store_true",

@@ -3,7 +3,9 @@ root, and :func:`open_dataset`, which picks the loader.
 
 A TUM / BONN sequence may also be named by its official folder name (``rgbd_bonn_crowd``,
 also as ``bonn/rgbd_bonn_crowd``); ``gassidy download`` (gassidy_core/data/download.py)
-fetches any of them.
+fetches any of them. Slices cut out of an official recording under a folder name of
+their own (``bonn/crowd_420`` -> ``rgbd_bonn_crowd_420``, :data:`SLICE_SEQUENCES`) are
+opened the same way but are not downloadable.
 
 Data root: the ``data_root`` argument, else ``$GASSIDY_DATA``, else ``./data``. A sequence
 folder is looked for as ``<root>/<folder>`` and as ``<root>/tum/<folder>`` (or
@@ -67,6 +69,12 @@ BONN_SEQUENCES = {f"bonn/{k}": f"rgbd_bonn_{v}" for k, v in _BONN_ALIASES.items(
 BONN_SEQUENCES.update({f"bonn/{v}": f"rgbd_bonn_{v}" for v in _BONN_OFFICIAL})
 
 SEQUENCES: dict[str, str] = {**TUM_SEQUENCES, **BONN_SEQUENCES}
+# Frames of an official recording kept as a folder of their own (the real slices in
+# ../shared/data): a short name to open them by, kept apart from SEQUENCES because no
+# archive of that name exists to download.
+SLICE_SEQUENCES: dict[str, str] = {
+    "bonn/crowd_420": "rgbd_bonn_crowd_420",   # pairs 420-569 of rgbd_bonn_crowd
+}
 # official folder -> its first (preferred) short name: tum/walk_xyz before tum/fr3_walking_xyz
 _FOLDERS: dict[str, str] = {folder: short for short, folder in reversed(SEQUENCES.items())}
 
@@ -122,7 +130,10 @@ def resolve(name_or_path: str | Path, data_root: str | Path | None = None) -> Pa
     root = default_data_root(data_root)
     prefix = text.split("/", 1)[0]
     folder = sequence_folder(text)
-    if folder is not None and "/" in text:     # tum/walk_xyz, bonn/rgbd_bonn_crowd
+    if text in SLICE_SEQUENCES:                # bonn/crowd_420
+        sliced = SLICE_SEQUENCES[text]
+        candidates = [root / sliced, root / prefix / sliced]
+    elif folder is not None and "/" in text:     # tum/walk_xyz, bonn/rgbd_bonn_crowd
         candidates = [root / folder, root / prefix / folder] + ([] if text in SEQUENCES else [Path(text)])
     elif prefix in ("tum", "bonn") and not Path(text).exists():
         known = sorted(k for k in SEQUENCES if k.startswith(prefix + "/"))
@@ -158,7 +169,8 @@ def open_dataset(name_or_path: str | Path, data_root: str | Path | None = None, 
     if prefix in _LOADERS:
         return _LOADERS[prefix](text, data_root, **options)
     folder = resolve(name_or_path, data_root)
-    cls = BonnDataset if (_is_bonn(folder.resolve()) or text in BONN_SEQUENCES) else TUMDataset
+    bonn = text in BONN_SEQUENCES or (text in SLICE_SEQUENCES and prefix == "bonn")
+    cls = BonnDataset if (_is_bonn(folder.resolve()) or bonn) else TUMDataset
     allowed = set(inspect.signature(cls.__init__).parameters) - {"self", "root"}
     unknown = sorted(set(options) - allowed)
     if unknown:
@@ -168,7 +180,7 @@ def open_dataset(name_or_path: str | Path, data_root: str | Path | None = None, 
 
 
 def known_names() -> list[str]:
-    return sorted(SEQUENCES) + sorted(_LOADERS)
+    return sorted(SEQUENCES) + sorted(SLICE_SEQUENCES) + sorted(_LOADERS)
 
 
 def _open_synthetic(name: str, data_root=None, **options) -> Dataset:  # imported on use: the scene code is heavy

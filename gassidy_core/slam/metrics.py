@@ -13,6 +13,12 @@ at the end; its parts work on their own too, so the viewer can keep a live table
 - decisions (:class:`DecisionMetrics`) — where ground-truth labels exist, per-frame and
   micro-averaged precision / recall of the ``excluded`` ids against the moving ids
   (:func:`gassidy_core.eval.score_frame` conventions), and per-object counts;
+- motion_labels (:class:`MotionLabelMetrics`) — where the sequence has a ground-truth
+  trajectory and the run had masks: each (frame, object) labelled moving or still from
+  the ground-truth poses and depth (:mod:`gassidy_core.eval.motion_labels`; each frame
+  reduced to one point per object as it is processed, labelled at the end) and the
+  decisions scored against them (:mod:`gassidy_core.eval.motion_scores`); else a string
+  saying why there are none;
 - speed (:class:`StageTimes`) — fps (processed frames / wall time) and the mean and total
   of every ``timing_ms`` stage.
 
@@ -32,13 +38,16 @@ import numpy as np
 from gassidy_core.errors import DatasetError
 from gassidy_core.eval.decisions import FrameLabels, score_frame
 from gassidy_core.eval.images import lpips_or_none, psnr, ssim
+from gassidy_core.eval.motion_labels import MotionLabeller
+from gassidy_core.eval.motion_scores import motion_labels_summary
 from gassidy_core.eval.trajectory import Trajectory as EvalTrajectory
 from gassidy_core.eval.trajectory import compute_ate
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.events import FrameProcessed
 
 __all__ = [
-    "IMAGE_EVERY", "ImageScores", "ImageMetrics", "DecisionMetrics", "ExclusionByClass", "StageTimes", "RunMetrics",
+    "IMAGE_EVERY", "ImageScores", "ImageMetrics", "DecisionMetrics", "ExclusionByClass", "MotionLabelMetrics",
+    "StageTimes", "RunMetrics",
     "static_pixel_mask", "ghost_fraction", "trajectory_metrics", "as_eval_trajectory", "lpips_unavailable_reason",
 ]
 
@@ -333,6 +342,49 @@ class ExclusionByClass:
         return out
 
 
+class MotionLabelMetrics:
+    """The decisions against moving / still labels made from the ground truth (real
+    sequences have no labels of their own). Each frame's objects are reduced to one world
+    point each as the frame is processed (:meth:`add`: an erosion and a median per object,
+    milliseconds); labelling needs the frames after each one too, so it happens in
+    :meth:`summary`. Anything that goes wrong here is reported in the summary, never
+    raised into the run."""
+
+    def __init__(self, **options) -> None:
+        self.labeller = MotionLabeller(**options)
+        self.records: list[dict[str, Any]] = []   # the decisions, as decisions.jsonl has them (fields used)
+        self.frames_with_masks = 0
+        self.error: str | None = None
+
+    def add(self, frame, event: FrameProcessed, instances: list[Instance] | None) -> None:
+        self.records.append({"frame": int(event.frame), "objects": [
+            {"id": int(o.id), "class": str(o.class_name), "excluded": bool(o.excluded),
+             "state": getattr(o, "state", "") or None} for o in event.objects]})
+        if instances is None:
+            return
+        self.frames_with_masks += 1
+        if self.error is not None:
+            return
+        try:
+            self.labeller.add(event.frame, frame.timestamp, frame.gt_pose_c2w, frame.depth_m, frame.intrinsics,
+                              instances)
+        except Exception as exc:  # noqa: BLE001 - a metric must never stop the run
+            self.error = f"frame {event.frame}: {type(exc).__name__}: {exc}"
+
+    def summary(self, has_ground_truth: bool) -> dict[str, Any] | str:
+        """The ``motion_labels`` object of metrics.json, or why there is none."""
+        if not has_ground_truth:
+            return "no labels: the sequence has no ground-truth trajectory"
+        if self.frames_with_masks == 0:
+            return ("no labels: the run had no object masks (no segmenter, or the baseline on a sequence "
+                    "without labels of its own, which is not segmented)")
+        if self.error is not None:
+            return f"no labels: {self.error}"
+        if not any(r["objects"] for r in self.records):
+            return "no decisions to score: no object reached the run's decisions (the baseline uses none)"
+        return motion_labels_summary(self.records, self.labeller.labels(), self.labeller.options())
+
+
 # ----------------------------------------------------------------------------- speed
 
 
@@ -371,6 +423,7 @@ class RunMetrics:
         self.images = ImageMetrics(every, use_lpips)
         self.decisions = DecisionMetrics()
         self.exclusion = ExclusionByClass()
+        self.motion = MotionLabelMetrics()
         self.stages = StageTimes()
         self.timestamps: list[float] = []
         self.poses_c2w: list[np.ndarray] = []
@@ -380,9 +433,11 @@ class RunMetrics:
     def n_frames(self) -> int:
         return len(self.timestamps)
 
-    def add_frame(self, frame, event: FrameProcessed, labels: FrameLabels | None = None) -> None:
+    def add_frame(self, frame, event: FrameProcessed, labels: FrameLabels | None = None,
+                  instances: list[Instance] | None = None) -> None:
         """One processed frame: its input (``frame``: gassidy_core.data.Frame), the core's
-        ``event`` and its ground-truth labels. The image scores of a due frame
+        ``event``, its ground-truth labels and the segmenter's ``instances`` (None: the
+        frame was not segmented). The image scores of a due frame
         (:meth:`images_due`) come separately, from :meth:`add_images`, once the map holds
         the frame's keyframes."""
         self.timestamps.append(float(event.timestamp))
@@ -392,6 +447,7 @@ class RunMetrics:
             self.flag_counts[flag] = self.flag_counts.get(flag, 0) + 1
         self.decisions.add(event.frame, frame.stem, event.objects, labels)
         self.exclusion.add(event.objects)
+        self.motion.add(frame, event, instances)
 
     def images_due(self, frame_index: int) -> bool:
         """Is this frame one of those the image scores are taken on (every ``every``-th)?"""
@@ -419,6 +475,12 @@ class RunMetrics:
             if getattr(out, "depth", None) is not None and getattr(out, "alpha", None) is not None else None
         return self.images.add(event.frame, rendered, frame.rgb, mask, source, valid_depth=depth > 0, ghosts=ghosts)
 
+    def _motion_labels(self) -> dict[str, Any] | str:
+        try:
+            return self.motion.summary(self.gt is not None)
+        except Exception as exc:  # noqa: BLE001 - the other metrics still matter
+            return f"no labels: they could not be computed ({type(exc).__name__}: {exc})"
+
     def summary(self, wall_s: float) -> dict[str, Any]:
         """The metrics.json ``metrics`` object. ``wall_s``: seconds the frame loop took."""
         n = self.n_frames
@@ -431,6 +493,7 @@ class RunMetrics:
             "decisions": decisions,
             "decisions_note": None if decisions is not None else "no processed frame has ground-truth motion labels",
             "exclusion_by_class": self.exclusion.summary(),
+            "motion_labels": self._motion_labels(),
             "flags": dict(self.flag_counts),
             "speed": {
                 "fps": n / wall_s if wall_s > 0 and n else None,

@@ -255,7 +255,7 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
                         timing["segmentation"] = seg_ms
                 event = system.process(frame, instances if cfg.slam.dynamic else None, flags=flags,
                                        timing_ms=timing, params_changed=changed)
-                metrics.add_frame(frame, event, frame_labels)
+                metrics.add_frame(frame, event, frame_labels, instances)
                 if metrics.images_due(event.frame):
                     image_queue.append((frame, event, instances, frame_labels))
                 _score_images(image_queue, metrics, system)
