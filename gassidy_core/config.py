@@ -367,6 +367,19 @@ class DynamicsConfig(_Section):
         2, "flows_and_depth: frames in a row the flows alone must call an object dynamic to exclude it again "
         "after it came back (1 = as the first time)", range=(1, None)
     )
+    filter: Literal["evidence", "lifecycle"] = _field(
+        "evidence", "how per-frame verdicts become the excluded set: evidence = each object's log-odds of moving, "
+        "accumulated over its frames (new objects undecided until shown static); lifecycle = the paper's table "
+        "(new objects in use; once dynamic, out until static_frames_to_return static frames)"
+    )
+    evidence_decay: float = _field(0.7, "evidence: the log-odds' decay per frame with evidence (1 = none)",
+                                   range=(0, 1), closed=_LEFT_OPEN)
+    p_static: float = _field(0.3, "evidence: an object is used when its P(moving) falls below this", range=(0, 0.5),
+                             closed=_OPEN)
+    evidence_frames: int = _field(3, "evidence: frames with evidence a new object needs before it is used",
+                                  range=(1, None))
+    depth_weight: float = _field(1.0, "evidence: weight of the in-front-of-map share's vote", range=(0, None))
+    flows_weight: float = _field(0.5, "evidence: weight of the loss flows' vote (2 P(dynamic) - 1)", range=(0, None))
     seed: int = _field(0, "random seed of the GMM fit")
 
 

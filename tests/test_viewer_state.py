@@ -263,11 +263,22 @@ def test_decisions_table_plot_and_status_content():
     history.ingest([(0.0, run_started(10)), (0.1, frame_event(0, objects=objs))])
     rec = history.frames[0]
     table = decisions_markdown(rec)
-    assert "| 1 | person | 0.9995 | 62 % | dynamic (flows+depth) | excluded | 3 |" in table
-    assert "| 2 | chair | 0.2500 | 3 % | static | in use | — |" in table
-    assert "| 3 | box | — | — | unknown | in use | — |" in table
+    assert "| 1 | person | 0.9995 | 62 % | dynamic (flows+depth) | — / — | — | excluded | 3 |" in table
+    assert "| 2 | chair | 0.2500 | 3 % | static | — / — | — | in use | — |" in table
+    assert "| 3 | box | — | — | unknown | — / — | — | in use | — |" in table
     # dynamic from the depth evidence alone, whatever the GMM said
-    assert "| 4 | person | 0.1000 | 90 % | dynamic (depth) | excluded | 3 |" in table
+    assert "| 4 | person | 0.1000 | 90 % | dynamic (depth) | — / — | — | excluded | 3 |" in table
+    # The accumulated evidence: this frame's votes, P(moving) so far and the state it gives.
+    accumulated = [ObjectDecision(5, "person", 0.2, False, True, 0, 2, [0.0] * 4, 0.05, "", state="undecided",
+                                  p_moving=0.3775, llr_depth=-0.8333, llr_flows=float("nan"), evidence_frames=1),
+                   ObjectDecision(6, "chair", 0.9, True, False, 0, 0, [0.0] * 4, 0.0, "flows", state="static",
+                                  p_moving=0.0912, llr_depth=-1.0, llr_flows=0.4, evidence_frames=9)]
+    later = RunHistory()
+    later.ingest([(0.0, run_started(10)), (0.1, frame_event(0, objects=objs + accumulated))])
+    table = decisions_markdown(later.frames[0])
+    assert "| 5 | person | 0.2000 | 5 % | static | -0.83 / — | 0.3775 | undecided (out) | 2 |" in table
+    assert "| 6 | chair | 0.9000 | 0 % | dynamic (flows) | -1.00 / +0.40 | 0.0912 | in use | — |" in table
+    assert decision_rgb(later.frames[0].objects[4]) == decision_rgb(later.frames[0].objects[2])  # undecided
     data, series = loss_flow_plot(rec)
     assert len(data) == len(series) == 5       # x, background, person, chair, person 4 (the box has no flow)
     np.testing.assert_array_equal(data[0], [1, 2, 3, 4])

@@ -131,12 +131,17 @@ class ObjectRecord:
     loss_flow: np.ndarray     # [K-1] float32
     depth_conflict: float = float("nan")  # share of its pixels in front of the map's surface; NaN: map not there
     dynamic_by: str = ""      # "flows", "depth", "flows+depth"; "" when static
+    evidence_state: str = ""  # accumulated: "undecided", "static", "dynamic" ("" = the paper's lifecycle table)
+    p_moving: float = float("nan")   # accumulated P(moving)
+    llr_depth: float = float("nan")  # this frame's depth vote (NaN: none)
+    llr_flows: float = float("nan")  # this frame's loss-flow vote (NaN: none)
 
     @classmethod
     def from_decision(cls, d: ObjectDecision) -> ObjectRecord:
         return cls(int(d.id), str(d.class_name), float(d.p_dynamic), bool(d.dynamic_now), bool(d.excluded),
                    int(d.static_streak), int(d.frames_until_return), np.asarray(d.loss_flow, np.float32),
-                   float(d.depth_conflict), str(d.dynamic_by))
+                   float(d.depth_conflict), str(d.dynamic_by), str(d.state), float(d.p_moving),
+                   float(d.llr_depth), float(d.llr_flows))
 
     @property
     def decision(self) -> str:
@@ -149,7 +154,11 @@ class ObjectRecord:
 
     @property
     def state(self) -> str:
-        """The lifecycle state in words."""
+        """The accumulated state in words."""
+        if self.evidence_state == "undecided":
+            return "undecided (out)"
+        if self.evidence_state == "dynamic":
+            return "dynamic (out)"
         return "excluded" if self.excluded else "in use"
 
 

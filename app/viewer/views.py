@@ -29,6 +29,8 @@ _PALETTE = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#
 
 def decision_rgb(obj: ObjectRecord) -> tuple[int, int, int]:
     """The overlay colour of an object: its lifecycle state first, then this frame's decision."""
+    if obj.evidence_state == "undecided":   # out of tracking until its frames show it static
+        return _UNKNOWN
     if obj.excluded:
         return _EXCLUDED
     if obj.dynamic_now:
@@ -70,6 +72,10 @@ def _p(value: float) -> str:
     return "—" if not math.isfinite(value) else f"{value:.4f}"
 
 
+def _vote(value: float) -> str:
+    return "—" if not math.isfinite(value) else f"{value:+.2f}"
+
+
 def decisions_markdown(rec: FrameRecord | None) -> str:
     """The decisions table of one frame (id, class, P(dynamic), decision, lifecycle state,
     frames until return)."""
@@ -79,11 +85,13 @@ def decisions_markdown(rec: FrameRecord | None) -> str:
             + (" · keyframe" if rec.keyframe else ""))
     if not rec.objects:
         return head + "\n\n_no objects in this frame_"
-    rows = ["| id | class | P(dyn) | in front of map | decision | state | back in |", "|---:|---|---:|---:|---|---|---:|"]
+    rows = ["| id | class | P(dyn) | in front of map | decision | votes: depth / flows | P(moving) so far "
+            "| state | back in |", "|---:|---|---:|---:|---|---|---:|---|---:|"]
     for o in rec.objects:
         back = str(o.frames_until_return) if o.excluded else "—"
         off = "—" if not math.isfinite(o.depth_conflict) else f"{100 * o.depth_conflict:.0f} %"
-        rows.append(f"| {o.id} | {o.class_name} | {_p(o.p_dynamic)} | {off} | {o.decision} | {o.state} | {back} |")
+        rows.append(f"| {o.id} | {o.class_name} | {_p(o.p_dynamic)} | {off} | {o.decision} | "
+                    f"{_vote(o.llr_depth)} / {_vote(o.llr_flows)} | {_p(o.p_moving)} | {o.state} | {back} |")
     changed = f"\n\nchanged from this frame: `{'`, `'.join(rec.params_changed)}`" if rec.params_changed else ""
     return head + "\n\n" + "\n".join(rows) + changed
 

@@ -66,6 +66,12 @@ class ObjectDecision:
     loss_flow: list[float]    # [K-1] dL_k = L_{k+1} - L_k over the coarse iterations
     depth_conflict: float = float("nan")  # share of its pixels in front of the map's surface (NaN: map not there)
     dynamic_by: str = ""      # what made it dynamic this frame: "flows", "depth", "flows+depth"; "" = static
+    # The accumulated decision (dynamics.filter: evidence; gassidy_core.slam.evidence):
+    state: str = ""           # "undecided", "static" or "dynamic" ("" without dynamic handling)
+    p_moving: float = float("nan")   # sigmoid of the accumulated log-odds of moving
+    llr_depth: float = float("nan")  # this frame's depth vote in [-1, 1] x weight (NaN: no evidence)
+    llr_flows: float = float("nan")  # this frame's loss-flow vote (NaN: no evidence)
+    evidence_frames: int = 0  # frames so far that brought evidence
 
 
 @dataclass

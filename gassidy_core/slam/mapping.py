@@ -369,6 +369,9 @@ class Mapper:
                 loss = self._optimise(gmap, self.window, self.cfg.iters, kf.excluded_ids, rng)
                 pruned += self._prune_transparent(gmap)
                 iters += self.cfg.iters
+        if self.cfg.reseed_excluded and kf.excluded_ids:
+            # Objects not yet known to be static: their own probation copies, not background.
+            n_new += self._seed_probation(gmap, kf, kf.excluded_ids)
         return MappingStats(n_new, 0, pruned, iters, loss, (time.perf_counter() - t0) * 1e3)
 
     def add_keyframe(self, gmap: GaussianMap, kf: Keyframe, excluded_now: set[int]) -> MappingStats:

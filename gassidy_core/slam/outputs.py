@@ -81,7 +81,7 @@ DECISION_KEYS = (
 #: The keys of every object in a line's ``objects`` list, in file order.
 OBJECT_KEYS = (
     "id", "class", "p_dynamic", "dynamic_now", "excluded", "loss_flow", "static_streak", "frames_until_return",
-    "depth_conflict", "dynamic_by",
+    "depth_conflict", "dynamic_by", "state", "p_moving", "llr_depth", "llr_flows", "evidence_frames",
 )  # fmt: skip
 
 TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
@@ -99,6 +99,11 @@ def _object_record(obj: ObjectDecision) -> dict[str, Any]:
         "frames_until_return": int(obj.frames_until_return),
         "depth_conflict": float(obj.depth_conflict),
         "dynamic_by": str(obj.dynamic_by),
+        "state": str(obj.state),
+        "p_moving": float(obj.p_moving),
+        "llr_depth": float(obj.llr_depth),
+        "llr_flows": float(obj.llr_flows),
+        "evidence_frames": int(obj.evidence_frames),
     }
 
 

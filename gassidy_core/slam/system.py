@@ -16,6 +16,7 @@ ground truth after SE(3) alignment.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from typing import Iterable
 
@@ -31,6 +32,7 @@ from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.render.culling import ViewSubset
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify, combine_evidence, depth_conflicts
+from gassidy_core.slam.evidence import EvidenceFilter, frame_evidence
 from gassidy_core.slam.events import (
     EventBus,
     FrameImages,
@@ -148,6 +150,8 @@ class SlamSystem:
         self.map_snapshots = False    # MapSnapshot after each keyframe's mapping
         self.apply_config(cfg)
         self.lifecycle = LifecycleTable(cfg.dynamics.static_frames_to_return)
+        d = cfg.dynamics
+        self.evidence = EvidenceFilter(d.evidence_decay, d.p_static, d.evidence_frames)
         self.selector = KeyframeSelector.from_config(cfg.keyframes)
         self.mapper = Mapper(cfg.mapping, cfg.loss, intrinsics, self.render_settings, seed=cfg.dynamics.seed)
         # Threaded, the worker maps on its own copy and self.gaussians is the tracker's.
@@ -170,7 +174,21 @@ class SlamSystem:
         self.render_settings = RenderSettings.from_config(cfg.render)
         self.tracker = Tracker(cfg.tracking, self.render_settings)
         if hasattr(self, "lifecycle"):
-            self.lifecycle.static_frames_to_return = cfg.dynamics.static_frames_to_return
+            d = cfg.dynamics
+            self.lifecycle.static_frames_to_return = d.static_frames_to_return
+            self.evidence.decay, self.evidence.p_static, self.evidence.min_frames = \
+                d.evidence_decay, d.p_static, d.evidence_frames
+
+    @property
+    def accumulates_evidence(self) -> bool:
+        """Objects are decided by the evidence filter (``dynamics.filter: evidence``), not
+        the paper's lifecycle table."""
+        return self.cfg.dynamics.filter == "evidence"
+
+    def _excluded_now(self) -> set[int]:
+        if not self.cfg.slam.dynamic:
+            return set()
+        return self.evidence.excluded_ids() if self.accumulates_evidence else self.lifecycle.excluded_ids()
 
     # ------------------------------------------------------------------ threads and mapping
 
@@ -330,6 +348,49 @@ class SlamSystem:
             need[oid] = self.cfg.dynamics.flows_frames if came_back else 1
         return need
 
+    def _frame_votes(self, present: list[int], decision: GmmDecision | None,
+                     conflicts: dict[int, float]) -> dict[int, tuple[float, float]]:
+        """Each present object's evidence of this frame, (llr_depth, llr_flows)
+        (:func:`gassidy_core.slam.evidence.frame_evidence`; NaN = none): the GMM speaks of an
+        object only when it found two groups and the object had samples."""
+        d = self.cfg.dynamics
+        votes = {}
+        for oid in present:
+            p = None
+            if decision is not None and decision.n_components == 2 and decision.n_samples.get(oid, 0) > 0:
+                p = decision.p_dynamic.get(oid)
+            votes[oid] = frame_evidence(conflicts.get(oid, float("nan")), p, d.depth_conflict,
+                                        d.depth_weight, d.flows_weight)
+        return votes
+
+    @staticmethod
+    def _vote_reasons(votes: dict[int, tuple[float, float]]) -> dict[int, tuple[str, float]]:
+        """Per object: which parts voted dynamic ("depth", "flows", "flows+depth", "") and the vote's sum."""
+        out = {}
+        for oid, (dv, fv) in votes.items():
+            parts = [name for name, v in (("flows", fv), ("depth", dv)) if math.isfinite(v) and v > 0]
+            total = sum(v for v in (dv, fv) if math.isfinite(v))
+            out[oid] = ("+".join(parts), total)
+        return out
+
+    def _object_decision(self, oid: int, decision: GmmDecision | None, flows, conflicts: dict[int, float],
+                         dynamic_by: dict[int, str], excluded: set[int]) -> ObjectDecision:
+        """One object's row of this frame: the frame's verdicts and the accumulated state."""
+        p = decision.p_dynamic.get(oid, float("nan")) if decision is not None else float("nan")
+        row = dict(id=oid, class_name=self.class_names.get(oid, "object"), p_dynamic=float(p),
+                   dynamic_now=bool(dynamic_by.get(oid)), excluded=oid in excluded,
+                   loss_flow=[float(v) for v in flows.flow(oid)] if flows is not None else [],
+                   depth_conflict=float(conflicts.get(oid, float("nan"))), dynamic_by=dynamic_by.get(oid, ""))
+        if self.cfg.slam.dynamic and self.accumulates_evidence and oid in self.evidence:
+            ev = self.evidence.state(oid)
+            return ObjectDecision(**row, static_streak=0, frames_until_return=ev.frames_to_use, state=ev.state,
+                                  p_moving=ev.p_moving, llr_depth=ev.llr_depth, llr_flows=ev.llr_flows,
+                                  evidence_frames=ev.frames_with_evidence)
+        st = self.lifecycle.state(oid) if oid in self.lifecycle else None
+        state = ("dynamic" if st.excluded else "static") if st else ""
+        return ObjectDecision(**row, static_streak=st.static_streak if st else 0,
+                              frames_until_return=st.frames_until_return if st else 0, state=state)
+
     def _plausible_step(self, T: torch.Tensor, T_prev: torch.Tensor, tf, exposure: tuple[float, float]) -> bool:
         """Is ``T`` a believable pose after ``T_prev``: within the constant-velocity cap of
         motion per frame, and no worse explained by the map than ``T_prev``?"""
@@ -422,7 +483,11 @@ class SlamSystem:
                 log.warning("frame %d (%s): the first frame with valid depth; the map starts here",
                             frame.index, frame.stem)
                 self.selector.reset()  # the seeding frame is the first keyframe
-            kf = Keyframe(0, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam)
+            if dynamic and self.accumulates_evidence:
+                # Every object is new: undecided, so not background of the first map (its own
+                # probation copy is seeded instead), until its frames show it static.
+                excluded = self.evidence.update(frame.index, present, {})
+            kf = Keyframe(0, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam, set(excluded))
             t0 = time.perf_counter()
             with thread_team(self._mapper_team()):
                 self.gaussians, stats = self.map_worker.initialize(kf, cfg.mapping, cfg.loss)
@@ -439,7 +504,7 @@ class SlamSystem:
             T_init = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64)) if present else T_guess
             scale = cfg.tracking.resolution_scale
             expo_init = self.exposure
-            excluded_before = self.lifecycle.excluded_ids() if dynamic else set()
+            excluded_before = self._excluded_now()
             ids_coarse = self._mask_unusable(id_image, excluded_before, T_init)
             # The coarse phase runs on the pyramid's coarsest level, the fine phase on its finest
             # (tracking.pyramid_levels; 1 = both at resolution_scale). Running the fine phase
@@ -458,12 +523,19 @@ class SlamSystem:
             if dynamic and present and coarse.last_render is not None:
                 # Logged in both readings; part of the decision only with evidence = flows_and_depth.
                 conflicts = self._depth_conflicts(coarse.last_render, tf, present)
-            for oid in present:
-                self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
-            dynamic_by = combine_evidence(flows_dynamic, conflicts, d.evidence, d.depth_conflict,
-                                          self._flows_streak, self._flows_frames_needed(present, excluded_before))
-            dyn_now = set(dynamic_by)
-            excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
+            if self.accumulates_evidence:
+                votes = self._frame_votes(present, decision, conflicts)
+                dynamic_by = {oid: by for oid, (by, total) in self._vote_reasons(votes).items() if total > 0}
+                excluded = self.evidence.update(frame.index, present, votes) if dynamic else set()
+                # Moved on: voted dynamic now and more likely moving than not.
+                dyn_now = {oid for oid in dynamic_by if self.evidence.state(oid).state == "dynamic"}
+            else:
+                for oid in present:
+                    self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
+                dynamic_by = combine_evidence(flows_dynamic, conflicts, d.evidence, d.depth_conflict,
+                                              self._flows_streak, self._flows_frames_needed(present, excluded_before))
+                dyn_now = set(dynamic_by)
+                excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
             for oid in excluded - excluded_before:
                 self._excluded_at_keyframe[oid] = self.n_keyframes
             # Only probation copies (re-seeded at a keyframe after the exclusion): the
@@ -564,20 +636,7 @@ class SlamSystem:
             if self.map_worker.threaded:   # (inline, the edit pruned this very map)
                 self.gaussians.prune(stale)
 
-        objects = []
-        for oid in present:
-            st = self.lifecycle.state(oid) if oid in self.lifecycle else None
-            p = decision.p_dynamic.get(oid, float("nan")) if decision is not None else float("nan")
-            objects.append(ObjectDecision(
-                id=oid, class_name=self.class_names.get(oid, "object"), p_dynamic=float(p),
-                dynamic_now=bool(dynamic_by.get(oid)),
-                excluded=oid in excluded,
-                static_streak=st.static_streak if st else 0,
-                frames_until_return=st.frames_until_return if st else 0,
-                loss_flow=[float(v) for v in flows.flow(oid)] if flows is not None else [],
-                depth_conflict=float(conflicts.get(oid, float("nan"))),
-                dynamic_by=dynamic_by.get(oid, ""),
-            ))
+        objects = [self._object_decision(oid, decision, flows, conflicts, dynamic_by, excluded) for oid in present]
         self._update_ate()
         timing["total"] = (time.perf_counter() - t_start) * 1e3 + timing.get("segmentation", 0.0)
         event = FrameProcessed(
