@@ -53,6 +53,9 @@ dynamics:
   evidence_frames: 3     # >= 1; evidence: frames with evidence a new object needs before it is used
   depth_weight: 1.0      # >= 0; evidence: weight of the in-front-of-map share's vote
   flows_weight: 0.5      # >= 0; evidence: weight of the loss flows' vote, 2 P(dynamic) - 1
+  free_space_gap: 10     # >= 0; evidence: the depth vote is each object's share of pixels where the frame
+                         # this many frames back saw through it (slam/free_space.py); 0 = the map's depth
+  free_space_even: 0.15  # (0, 1); evidence: the free-space share that votes neither way
   seed: 0                # GMM random seed
 
 keyframes:

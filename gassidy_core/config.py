@@ -380,6 +380,12 @@ class DynamicsConfig(_Section):
                                   range=(1, None))
     depth_weight: float = _field(1.0, "evidence: weight of the in-front-of-map share's vote", range=(0, None))
     flows_weight: float = _field(0.5, "evidence: weight of the loss flows' vote (2 P(dynamic) - 1)", range=(0, None))
+    free_space_gap: int = _field(
+        10, "evidence: the depth vote compares each object with the frame this many frames back (its share of "
+        "pixels where that frame saw through them, slam/free_space.py); 0 = against the map's depth", range=(0, None)
+    )
+    free_space_even: float = _field(0.15, "evidence: the free-space share that votes neither way", range=(0, 1),
+                                    closed=_OPEN)
     seed: int = _field(0, "random seed of the GMM fit")
 
 

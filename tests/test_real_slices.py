@@ -22,6 +22,7 @@ from app.cli import main
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 RPY = SHARED / "data" / "rgbd_dataset_freiburg1_rpy"
 CROWD = SHARED / "data" / "rgbd_bonn_crowd"
+CROWD_420 = SHARED / "data" / "rgbd_bonn_crowd_420"
 MODEL = SHARED / "models" / "yolov8n_320_quant_pc_ii_seg_coco-st.tflite"
 
 
@@ -75,3 +76,32 @@ def test_crowd_window_people_are_excluded_chairs_are_not(tmp_path):
         assert chair["share_excluded_settled"] <= 0.2, chair
     assert m["trajectory"]["ate_rmse_cm"] < 3.0
     assert m["images"]["ghost_fraction"] is not None and m["images"]["ghost_fraction"] < 0.10
+
+
+@pytest.mark.skipif(not CROWD_420.is_dir(), reason=f"the BONN crowd 420-569 slice is not at {CROWD_420} (../shared is absent)")
+@pytest.mark.skipif(not MODEL.is_file(), reason=f"the shared YOLOv8n-seg model is not at {MODEL} (../shared is absent)")
+@pytest.mark.skipif(_litert_missing() is not None, reason=_litert_missing() or "")
+def test_people_walking_across_the_first_frame_never_steer_tracking(tmp_path):
+    """The slice opens with three people walking across the first frame, close to the
+    camera. A new object is undecided until its frames show it static, so none of them
+    enters the first map as background or the fine phase while it moves; a chair seen
+    from the first frame is used once its frames show it static and is never judged
+    dynamic. Labels: the ground truth's motion of each mask (gassidy_core/eval)."""
+    out = tmp_path / "crowd420"
+    assert main(["run", "--path", str(CROWD_420), "--seg-model", str(MODEL), "--frames", "20", "--quiet",
+                 "--out", str(out)]) == 0
+    m = _metrics(out)
+    labels = m["motion_labels"]
+    assert isinstance(labels, dict), labels
+    moving = labels["moving_people"]
+    assert moving["pairs_all"] >= 40, moving
+    # Measured when written: 42 of 43 moving (frame, person) pairs from each one's 3rd frame in
+    # view (one person re-entering from behind another looked static for a frame), 48 of 49
+    # from frame 0; ATE 1.84 cm over the 20 frames (8.05 cm over 30 when they were background).
+    assert moving["share_excluded"] >= 0.9, moving
+    furniture = labels["furniture"]
+    assert furniture["dynamic"] == 0, furniture
+    decisions = [json.loads(line) for line in (out / "decisions.jsonl").read_text().splitlines()]
+    first = {o["id"] for o in decisions[0]["objects"] if o["class"] == "person"}
+    assert len(first) >= 2 and all(o["excluded"] for o in decisions[0]["objects"])
+    assert m["trajectory"]["ate_rmse_cm"] < 2.5, m["trajectory"]

@@ -463,7 +463,7 @@ def test_decisions_schema_keys_exact(tmp_path: Path) -> None:
         "id": 5, "class": "person", "p_dynamic": 0.25, "dynamic_now": False, "excluded": True,
         "loss_flow": [-0.1, 1.0, 0.05], "static_streak": 1, "frames_until_return": 2,
         "depth_conflict": None, "dynamic_by": "",   # no map evidence in this hand-made event
-        "state": "", "p_moving": None, "llr_depth": None, "llr_flows": None, "evidence_frames": 0,
+        "state": "", "p_moving": None, "llr_depth": None, "llr_flows": None, "evidence_frames": 0, "free_space": None,
     }  # fmt: skip
     assert records[0]["objects"][0]["p_dynamic"] is None  # NaN is not JSON
 

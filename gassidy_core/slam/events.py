@@ -72,6 +72,7 @@ class ObjectDecision:
     llr_depth: float = float("nan")  # this frame's depth vote in [-1, 1] x weight (NaN: no evidence)
     llr_flows: float = float("nan")  # this frame's loss-flow vote (NaN: no evidence)
     evidence_frames: int = 0  # frames so far that brought evidence
+    free_space: float = float("nan")  # share of its pixels where an earlier frame saw through (NaN: none)
 
 
 @dataclass

@@ -82,6 +82,7 @@ DECISION_KEYS = (
 OBJECT_KEYS = (
     "id", "class", "p_dynamic", "dynamic_now", "excluded", "loss_flow", "static_streak", "frames_until_return",
     "depth_conflict", "dynamic_by", "state", "p_moving", "llr_depth", "llr_flows", "evidence_frames",
+    "free_space",
 )  # fmt: skip
 
 TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
@@ -104,6 +105,7 @@ def _object_record(obj: ObjectDecision) -> dict[str, Any]:
         "llr_depth": float(obj.llr_depth),
         "llr_flows": float(obj.llr_flows),
         "evidence_frames": int(obj.evidence_frames),
+        "free_space": float(obj.free_space),
     }
 
 

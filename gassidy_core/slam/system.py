@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from typing import Iterable
 
 import numpy as np
@@ -33,6 +34,7 @@ from gassidy_core.render.culling import ViewSubset
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify, combine_evidence, depth_conflicts
 from gassidy_core.slam.evidence import EvidenceFilter, frame_evidence
+from gassidy_core.slam.free_space import free_space_conflicts
 from gassidy_core.slam.events import (
     EventBus,
     FrameImages,
@@ -167,6 +169,8 @@ class SlamSystem:
         self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
         self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
         self._excluded_at_keyframe: dict[int, int] = {}  # per object: keyframe count when it was last excluded
+        # The last frames' depth at tracking resolution and their poses (free-space evidence).
+        self._depth_history: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(1, cfg.dynamics.free_space_gap))
 
     def apply_config(self, cfg: GassidyConfig) -> None:
         """Use ``cfg`` from the next frame on (theta, lambda range, iteration counts...)."""
@@ -348,19 +352,44 @@ class SlamSystem:
             need[oid] = self.cfg.dynamics.flows_frames if came_back else 1
         return need
 
-    def _frame_votes(self, present: list[int], decision: GmmDecision | None,
-                     conflicts: dict[int, float]) -> dict[int, tuple[float, float]]:
+    @property
+    def _wants_free_space(self) -> bool:
+        return self.cfg.slam.dynamic and self.accumulates_evidence and self.cfg.dynamics.free_space_gap > 0
+
+    def _free_space_shares(self, id_image: np.ndarray, level, T_w2c: torch.Tensor,
+                           present: list[int]) -> dict[int, float]:
+        """Each present object's free-space conflict with the frame ``free_space_gap`` frames
+        back (:func:`gassidy_core.slam.free_space.free_space_conflicts`), at the fine tracking
+        level, from this frame's coarse pose; {} until that frame exists."""
+        gap = self.cfg.dynamics.free_space_gap
+        if not self._wants_free_space or len(self._depth_history) < gap or not present:
+            return {}
+        depth_ref, T_ref = self._depth_history[-gap]
+        if depth_ref.shape != tuple(level.depth_m.shape):
+            return {}
+        ids = resize_ids(id_image, level.depth_m.shape[1], level.depth_m.shape[0])
+        return free_space_conflicts(level.depth_m.numpy(), ids, T_w2c.to(torch.float64).numpy(), depth_ref, T_ref,
+                                    level.intrinsics, present, self.cfg.dynamics.depth_margin_m)
+
+    def _frame_votes(self, present: list[int], decision: GmmDecision | None, conflicts: dict[int, float],
+                     free_space: dict[int, float] | None = None) -> dict[int, tuple[float, float]]:
         """Each present object's evidence of this frame, (llr_depth, llr_flows)
-        (:func:`gassidy_core.slam.evidence.frame_evidence`; NaN = none): the GMM speaks of an
-        object only when it found two groups and the object had samples."""
+        (:func:`gassidy_core.slam.evidence.frame_evidence`; NaN = none): the depth vote from
+        its free-space share where the frame ``free_space_gap`` back saw there, else from its
+        share in front of the map; the GMM speaks of an object only when it found two groups
+        and the object had samples."""
         d = self.cfg.dynamics
+        free_space = free_space or {}
         votes = {}
         for oid in present:
             p = None
             if decision is not None and decision.n_components == 2 and decision.n_samples.get(oid, 0) > 0:
                 p = decision.p_dynamic.get(oid)
-            votes[oid] = frame_evidence(conflicts.get(oid, float("nan")), p, d.depth_conflict,
-                                        d.depth_weight, d.flows_weight)
+            share, even = free_space.get(oid, float("nan")), d.free_space_even
+            if not math.isfinite(share):
+                share, even = conflicts.get(oid, float("nan")), d.depth_conflict
+            votes[oid] = frame_evidence(share, p, even, d.depth_weight, d.flows_weight)
+        self._free_space_now = free_space
         return votes
 
     @staticmethod
@@ -380,7 +409,8 @@ class SlamSystem:
         row = dict(id=oid, class_name=self.class_names.get(oid, "object"), p_dynamic=float(p),
                    dynamic_now=bool(dynamic_by.get(oid)), excluded=oid in excluded,
                    loss_flow=[float(v) for v in flows.flow(oid)] if flows is not None else [],
-                   depth_conflict=float(conflicts.get(oid, float("nan"))), dynamic_by=dynamic_by.get(oid, ""))
+                   depth_conflict=float(conflicts.get(oid, float("nan"))), dynamic_by=dynamic_by.get(oid, ""),
+                   free_space=float(getattr(self, "_free_space_now", {}).get(oid, float("nan"))))
         if self.cfg.slam.dynamic and self.accumulates_evidence and oid in self.evidence:
             ev = self.evidence.state(oid)
             return ObjectDecision(**row, static_streak=0, frames_until_return=ev.frames_to_use, state=ev.state,
@@ -438,6 +468,7 @@ class SlamSystem:
         timing = dict(timing_ms or {})
         flags = list(flags)
         self._take_map(timing)
+        self._free_space_now: dict[int, float] = {}
         threads = self._tracker_team()
         set_thread_team(threads)
         dynamic = cfg.slam.dynamic
@@ -493,6 +524,9 @@ class SlamSystem:
                 self.gaussians, stats = self.map_worker.initialize(kf, cfg.mapping, cfg.loss)
             timing["mapping"] = (time.perf_counter() - t0) * 1e3
             last_render = self.render_view(se3_inverse(T).numpy())
+            if self._wants_free_space:
+                tf = make_tracking_frame(frame.rgb, depth, id_image, [], self.intrinsics, lam,
+                                         cfg.tracking.resolution_scale)
         elif not no_map:
             # With objects to judge, the coarse phase starts from the previous pose, as the
             # paper's: its loss flows are the evidence, and from a constant-velocity guess the
@@ -524,7 +558,8 @@ class SlamSystem:
                 # Logged in both readings; part of the decision only with evidence = flows_and_depth.
                 conflicts = self._depth_conflicts(coarse.last_render, tf, present)
             if self.accumulates_evidence:
-                votes = self._frame_votes(present, decision, conflicts)
+                free = self._free_space_shares(id_image, pyramid[0], coarse.T_w2c, present)
+                votes = self._frame_votes(present, decision, conflicts, free)
                 dynamic_by = {oid: by for oid, (by, total) in self._vote_reasons(votes).items() if total > 0}
                 excluded = self.evidence.update(frame.index, present, votes) if dynamic else set()
                 # Moved on: voted dynamic now and more likely moving than not.
@@ -592,6 +627,9 @@ class SlamSystem:
         T = nearest_rigid(T.to(torch.float64))
         pose_c2w = se3_inverse(T).numpy()
         self.poses_c2w.append(pose_c2w)
+        if self._wants_free_space and tf is not None:
+            fine_level = tf if first else pyramid[0]
+            self._depth_history.append((fine_level.depth_m.numpy(), T.numpy()))
         self._previous = observed if (observed is not None and not (no_map and not first)) else None
         self.timestamps.append(frame.timestamp)
 
