@@ -45,9 +45,9 @@ dynamics:
   depth_conflict: 0.3    # [0, 1]; flows_and_depth: dynamic when more than this share of its pixels disagree
   flows_frames: 2        # >= 1; flows_and_depth: frames in a row the flows alone must call an object dynamic
                          # to exclude it again after it came back (one noisy verdict must not undo a return)
-  filter: evidence       # evidence (each object's log-odds of moving, accumulated over its frames; a new
-                         # object is undecided, out of tracking and of the background map, until shown
-                         # static) | lifecycle (the paper's table: new objects in use, out for 3 static frames)
+  filter: lifecycle      # lifecycle (the paper's table: new objects in use, out until 3 static frames) |
+                         # evidence (each object's log-odds of moving, accumulated over its frames; a new
+                         # object is undecided, out of tracking, until shown static: on trial, see README)
   evidence_decay: 0.7    # (0, 1]; evidence: the log-odds' decay per frame with evidence
   p_static: 0.3          # (0, 0.5); evidence: an object is used once its P(moving) is below this
   evidence_frames: 3     # >= 1; evidence: frames with evidence a new object needs before it is used

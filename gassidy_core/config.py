@@ -368,7 +368,7 @@ class DynamicsConfig(_Section):
         "after it came back (1 = as the first time)", range=(1, None)
     )
     filter: Literal["evidence", "lifecycle"] = _field(
-        "evidence", "how per-frame verdicts become the excluded set: evidence = each object's log-odds of moving, "
+        "lifecycle", "how per-frame verdicts become the excluded set: evidence = each object's log-odds of moving, "
         "accumulated over its frames (new objects undecided until shown static); lifecycle = the paper's table "
         "(new objects in use; once dynamic, out until static_frames_to_return static frames)"
     )

@@ -82,14 +82,14 @@ def test_crowd_window_people_are_excluded_chairs_are_not(tmp_path):
 @pytest.mark.skipif(not MODEL.is_file(), reason=f"the shared YOLOv8n-seg model is not at {MODEL} (../shared is absent)")
 @pytest.mark.skipif(_litert_missing() is not None, reason=_litert_missing() or "")
 def test_people_walking_across_the_first_frame_never_steer_tracking(tmp_path):
-    """The slice opens with three people walking across the first frame, close to the
-    camera. A new object is undecided until its frames show it static, so none of them
+    """With ``dynamics.filter: evidence``. The slice opens with three people walking across
+    the first frame, close to the camera. A new object is undecided until its frames show it static, so none of them
     enters the first map as background or the fine phase while it moves; a chair seen
     from the first frame is used once its frames show it static and is never judged
     dynamic. Labels: the ground truth's motion of each mask (gassidy_core/eval)."""
     out = tmp_path / "crowd420"
     assert main(["run", "--path", str(CROWD_420), "--seg-model", str(MODEL), "--frames", "20", "--quiet",
-                 "--out", str(out)]) == 0
+                 "--set", "dynamics.filter=evidence", "--out", str(out)]) == 0
     m = _metrics(out)
     labels = m["motion_labels"]
     assert isinstance(labels, dict), labels

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gassidy_core.config import DynamicsConfig, load_config
+from gassidy_core.config import load_config
 from gassidy_core.data.synthetic import generate_sequence
 from gassidy_core.eval.trajectory import Trajectory, compute_ate
 from gassidy_core.slam.system import SlamSystem
@@ -24,21 +24,14 @@ def run(variant: str, baseline: bool = False, frames: int = 60, sets: list[str] 
     seq = generate_sequence(variant, n_frames=frames, width=160, height=120, seed=0)
     cfg = load_config("synthetic", SETTINGS + list(sets) + (["slam.dynamic=false"] if baseline else []))
     system = SlamSystem(cfg, seq.frames[0].intrinsics)
-    excluded, dynamic = [], []
+    excluded = []
     for f in seq.frames:
         ev = system.process(f, f.extras["instances"])
         excluded.append({o.id for o in ev.objects if o.excluded})
-        dynamic.append({o.id for o in ev.objects if o.state == "dynamic"})
     gt = Trajectory(np.array([f.timestamp for f in seq.frames]), np.stack([f.gt_pose_c2w for f in seq.frames]))
     ate = compute_ate(gt, Trajectory(np.array(system.timestamps), np.stack(system.poses_c2w)))
     moving = [set(seq.labels[f.stem]["moving"]) for f in seq.frames]
-    return ate.rmse_cm, excluded, moving, seq.instances_classes, dynamic
-
-
-#: Frames a new object seen at the start is undecided (out of tracking and of the background
-#: map) when each frame after the first shows it static: the first brings no evidence (there
-#: is no map to compare with), and the evidence_frames-th frame with evidence brings it in.
-UNDECIDED = DynamicsConfig().evidence_frames
+    return ate.rmse_cm, excluded, moving, seq.instances_classes
 
 
 @pytest.fixture(scope="module")
@@ -79,27 +72,25 @@ def test_walking_beats_the_static_baseline(walking_spec_seeding, walking_baselin
 
 
 def test_walker_is_excluded_while_it_moves_and_the_chair_never(walking):
-    _, excluded, moving, classes, dynamic = walking
+    _, excluded, moving, classes = walking
     person, chair = _id_of(classes, "person"), _id_of(classes, "chair")
     moving_frames = [k for k, m in enumerate(moving) if person in m and k > 0]  # frame 0 has no decision
     assert len(moving_frames) >= 10
     hit = sum(person in excluded[k] for k in moving_frames) / len(moving_frames)
     assert hit >= 0.7, f"walker excluded in {hit:.0%} of the frames where it moves"
-    assert not any(chair in e for e in excluded[UNDECIDED:]), "the static chair was excluded"
-    assert all(chair in e for e in excluded[:UNDECIDED]), "the chair was used before its frames showed it static"
-    assert not any(chair in d for d in dynamic), "the static chair was judged dynamic"
+    assert not any(chair in e for e in excluded), "the static chair was excluded"
 
 
 def test_moved_box_is_excluded_while_moving_and_comes_back(moved_box):
-    _, excluded, moving, classes, dynamic = moved_box
+    _, excluded, moving, classes = moved_box
     box, chair = _id_of(classes, "box"), _id_of(classes, "chair")
     moving_frames = [k for k, m in enumerate(moving) if box in m]
     first, last = moving_frames[0], moving_frames[-1]
     assert len(moving_frames) >= 10 and last < len(moving) - 15
-    before = [box in excluded[k] for k in range(UNDECIDED, first)]
+    before = [box in excluded[k] for k in range(1, first)]
     during = [box in excluded[k] for k in moving_frames]
     after = [box in excluded[k] for k in range(last + 10, len(moving))]  # time to return
     assert sum(before) == 0, "the box was excluded before it moved"
     assert sum(during) / len(during) >= 0.7, f"excluded in {sum(during)}/{len(during)} moving frames"
     assert sum(after) / len(after) <= 0.3, f"still excluded in {sum(after)}/{len(after)} frames after it stopped"
-    assert not any(chair in e for e in excluded[UNDECIDED:]) and not any(chair in d for d in dynamic)
+    assert not any(chair in e for e in excluded)
