@@ -185,11 +185,12 @@ def test_viewer_on_the_real_crowd_slice(tmp_path, monkeypatch):
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.goto(f"http://127.0.0.1:{viewer.port}")
             page_shows(page, viewer, "finished", exact=True)
-            time.sleep(1.0)                                   # the last images and table reach the page
             assert viewer.session.error is None
             people = page.locator("table tr").filter(has_text="person")
-            assert people.count() >= 1
-            assert people.filter(has_text="excluded").count() >= 1, people.all_inner_texts()
+            try:                                              # the last frame's table reaches the page
+                people.filter(has_text="excluded").first.wait_for(timeout=30_000)
+            except Exception as exc:
+                raise AssertionError(f"no person row says excluded: {people.all_inner_texts()}") from exc
             assert page.get_by_text("No object masks").count() == 0
             n_series = page.evaluate(
                 "() => Object.values(window.__viserTestpoints?.uplots ?? {}).map(p => p.chart.series.length)")

@@ -156,10 +156,10 @@ class ObjectRecord:
     def state(self) -> str:
         """The accumulated state in words."""
         if self.evidence_state == "undecided":
-            return "undecided (out)"
-        if self.evidence_state == "dynamic":
-            return "dynamic (out)"
-        return "excluded" if self.excluded else "in use"
+            return "excluded (undecided)"
+        if self.evidence_state == "dynamic" or self.excluded:
+            return "excluded (dynamic)"
+        return "in use"
 
 
 @dataclass
