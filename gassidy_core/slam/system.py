@@ -389,7 +389,6 @@ class SlamSystem:
             if not math.isfinite(share):
                 share, even = conflicts.get(oid, float("nan")), d.depth_conflict
             votes[oid] = frame_evidence(share, p, even, d.depth_weight, d.flows_weight)
-        self._free_space_now = free_space
         return votes
 
     @staticmethod
@@ -403,14 +402,15 @@ class SlamSystem:
         return out
 
     def _object_decision(self, oid: int, decision: GmmDecision | None, flows, conflicts: dict[int, float],
-                         dynamic_by: dict[int, str], excluded: set[int]) -> ObjectDecision:
+                         free_space: dict[int, float], dynamic_by: dict[int, str],
+                         excluded: set[int]) -> ObjectDecision:
         """One object's row of this frame: the frame's verdicts and the accumulated state."""
         p = decision.p_dynamic.get(oid, float("nan")) if decision is not None else float("nan")
         row = dict(id=oid, class_name=self.class_names.get(oid, "object"), p_dynamic=float(p),
                    dynamic_now=bool(dynamic_by.get(oid)), excluded=oid in excluded,
                    loss_flow=[float(v) for v in flows.flow(oid)] if flows is not None else [],
                    depth_conflict=float(conflicts.get(oid, float("nan"))), dynamic_by=dynamic_by.get(oid, ""),
-                   free_space=float(getattr(self, "_free_space_now", {}).get(oid, float("nan"))))
+                   free_space=float(free_space.get(oid, float("nan"))))
         if self.cfg.slam.dynamic and self.accumulates_evidence and oid in self.evidence:
             ev = self.evidence.state(oid)
             return ObjectDecision(**row, static_streak=0, frames_until_return=ev.frames_to_use, state=ev.state,
@@ -468,7 +468,6 @@ class SlamSystem:
         timing = dict(timing_ms or {})
         flags = list(flags)
         self._take_map(timing)
-        self._free_space_now: dict[int, float] = {}
         threads = self._tracker_team()
         set_thread_team(threads)
         dynamic = cfg.slam.dynamic
@@ -493,6 +492,7 @@ class SlamSystem:
         decision: GmmDecision | None = None
         flows = None
         conflicts: dict[int, float] = {}
+        free: dict[int, float] = {}      # free-space shares (evidence filter only)
         dynamic_by: dict[int, str] = {}
         excluded: set[int] = set()
         moved_on: set[int] = set()
@@ -674,7 +674,7 @@ class SlamSystem:
             if self.map_worker.threaded:   # (inline, the edit pruned this very map)
                 self.gaussians.prune(stale)
 
-        objects = [self._object_decision(oid, decision, flows, conflicts, dynamic_by, excluded) for oid in present]
+        objects = [self._object_decision(oid, decision, flows, conflicts, free, dynamic_by, excluded) for oid in present]
         self._update_ate()
         timing["total"] = (time.perf_counter() - t_start) * 1e3 + timing.get("segmentation", 0.0)
         event = FrameProcessed(
