@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib.util
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +19,7 @@ from gassidy_core.segmentation.association import (
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.segmentation.factory import association_options
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_material import SHARED
 MODEL = SHARED / "models" / "yolov8n_320_quant_pc_ii_seg_coco-st.tflite"
 CROWD_420 = SHARED / "data" / "rgbd_bonn_crowd_420"
 

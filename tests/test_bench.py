@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
 
 import pytest
 from evo_reference import evo_ate_cm
@@ -20,7 +19,7 @@ from app.cli import main
 from gassidy_core.slam.outputs import read_decisions
 
 FRAMES = 5
-PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "gassidy.tex"
+from shared_material import PAPER
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 

@@ -8,7 +8,6 @@ import argparse
 import importlib.util
 import json
 import logging
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -21,7 +20,7 @@ from gassidy_core.data.synthetic import TUM_FR3_INTRINSICS, generate_sequence
 from gassidy_core.errors import SegmentationError
 from gassidy_core.segmentation import GroundTruthSegmenter, MaskFolderSegmenter, make_segmenter
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_material import SHARED
 MODEL = SHARED / "models" / "yolov8n_320_quant_pc_ii_seg_coco-st.tflite"
 HAVE_LITERT = importlib.util.find_spec("ai_edge_litert") is not None
 

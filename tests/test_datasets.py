@@ -22,7 +22,7 @@ from gassidy_core.data.tum import (TUM_INTRINSICS, PoseLookup, TUMDataset, assoc
                                    read_groundtruth)
 from gassidy_core.errors import DatasetError
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from shared_material import SHARED_DATA
 W, H = 32, 24
 K_SMALL = dict(fx=30.0, fy=31.0, cx=15.5, cy=11.5, width=W, height=H)
 

@@ -29,7 +29,7 @@ from gassidy_core.segmentation.mask_cache import RECORD_FILE, read_record, user_
 from gassidy_core.slam.events import RunFinished, RunStarted
 from gassidy_core.slam.pipeline import dataset_from_config
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_material import SHARED
 CROWD = SHARED / "data" / "rgbd_bonn_crowd"
 MODELS = SHARED / "models"
 MODEL = MODELS / "yolov8n_320_quant_pc_ii_seg_coco-st.tflite"

@@ -21,7 +21,7 @@ from gassidy_core.eval.images import lpips_or_none, psnr, ssim
 from gassidy_core.eval.trajectory import (Trajectory, associate, ate_so_far, compute_ate,
                                           load_tum_trajectory)
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_material import SHARED
 WALK_XYZ = SHARED / "data" / "tum_fr3_walking_xyz"
 DYNASLAM = WALK_XYZ / "reference_trajectories" / "dynaslam_CameraTrajectory.txt"
 

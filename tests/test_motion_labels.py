@@ -29,7 +29,7 @@ from gassidy_core.eval.motion_labels import (
 )
 from gassidy_core.eval.motion_scores import score_motion_labels
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_material import SHARED
 DATA = Path(os.environ["GASSIDY_DATA"]) if os.environ.get("GASSIDY_DATA") else SHARED / "data"
 CROWD_420 = DATA / "rgbd_bonn_crowd_420"
 MODEL = SHARED / "models" / "yolov8n_320_quant_pc_ii_seg_coco-st.tflite"

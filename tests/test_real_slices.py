@@ -19,7 +19,10 @@ import pytest
 
 from app.cli import main
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_material import SHARED
+
+pytestmark = [pytest.mark.slow, pytest.mark.real_data]
+
 RPY = SHARED / "data" / "rgbd_dataset_freiburg1_rpy"
 CROWD = SHARED / "data" / "rgbd_bonn_crowd"
 CROWD_420 = SHARED / "data" / "rgbd_bonn_crowd_420"

@@ -21,7 +21,7 @@ from gassidy_core.segmentation.base import Instance, Segmenter
 from gassidy_core.segmentation.factory import make_segmenter
 from gassidy_core.segmentation.mask_folder import MaskFolderSegmenter, MaskFolderWriter
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_material import SHARED
 MODEL = SHARED / "models" / "yolov8n_320_quant_pc_ii_seg_coco-st.tflite"
 FRAMES = SHARED / "data" / "tum_fr3_walking_xyz" / "frames"
 STEM1 = "1341846313.553992"

@@ -14,6 +14,8 @@ from gassidy_core.data.synthetic import generate_sequence
 from gassidy_core.eval.trajectory import Trajectory, compute_ate
 from gassidy_core.slam.system import SlamSystem
 
+pytestmark = pytest.mark.slow
+
 SETTINGS = ["keyframes.max_gap=5", "tracking.resolution_scale=1.0"]
 # Every core: tracking and mapping give the same result on any thread count (tested in
 # test_map_worker.py); on one thread this pair of runs took 1.5x as long.

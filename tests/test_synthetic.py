@@ -16,7 +16,7 @@ from gassidy_core.data.synthetic import SyntheticGenerator, generate_sequence
 from gassidy_core.data.synthetic.sensor import DEPTH_SCALE, apply_depth_model, depth_noise_std
 from gassidy_core.errors import ConfigError, DatasetError
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_material import SHARED
 WALKING_XYZ_GT = SHARED / "data" / "tum_fr3_walking_xyz" / "groundtruth.txt"
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import importlib.util
 import re
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +18,8 @@ from fast_settings import FAST
 from app.viewer.headless import missing_reason
 
 _MISSING = missing_reason()
-pytestmark = pytest.mark.skipif(_MISSING is not None, reason=f"browser test skipped: {_MISSING}")
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(_MISSING is not None, reason=f"browser test skipped: {_MISSING}")]
 
 N_FRAMES = 10
 TIMEOUT_MS = 120_000
@@ -146,7 +146,7 @@ def test_viewer_in_headless_chromium(tmp_path):
     assert all(r["params_changed"] == [] for r in records if r["frame"] != k)
 
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from shared_material import SHARED_DATA
 CROWD = SHARED_DATA / "rgbd_bonn_crowd"
 REAL_FRAMES = 8
 
@@ -161,6 +161,7 @@ def _real_missing() -> str | None:
     return None
 
 
+@pytest.mark.real_data
 @pytest.mark.skipif(_real_missing() is not None, reason=f"real-data viewer test skipped: {_real_missing()}")
 def test_viewer_on_the_real_crowd_slice(tmp_path, monkeypatch):
     """`GASSIDY_DATA=../shared/data gassidy-viewer --dataset bonn/crowd`, no step by hand:

@@ -21,6 +21,7 @@ pytestmark = pytest.mark.skipif(_MISSING is not None, reason=f"soak test skipped
 SOAK = Path(__file__).resolve().parents[1] / "benchmarks" / "viewer_soak.py"
 
 
+@pytest.mark.slow
 def test_short_soak_loses_no_frame_and_reconnects(tmp_path):
     out = tmp_path / "result.json"
     argv = [sys.executable, str(SOAK), "--minutes", "1.5", "--tabs", "1", "--json", str(out), "--out", str(tmp_path / "work"),
