@@ -12,6 +12,7 @@ from gassidy_core.geometry import se3_exp, se3_inverse, se3_log
 from gassidy_core.render import RenderSettings
 from gassidy_core.slam.events import FrameProcessed, KeyframeAdded
 from gassidy_core.slam.mapping import Keyframe, Mapper
+from gassidy_core.slam.metrics import RunMetrics
 from gassidy_core.slam.system import SlamSystem
 from gassidy_core.slam.tracking import Tracker, make_tracking_frame
 
@@ -214,3 +215,35 @@ def test_warm_started_fine_phase_does_not_kick_the_converged_coarse_pose(static_
     full_rate = cfg.tracking.fine_lr_scale * min(cfg.tracking.lr_translation, cfg.tracking.lr_rotation)
     assert moves[False] > 0.9 * full_rate * 6 ** 0.5, moves
     assert moves[True] < 0.5 * moves[False], moves
+
+
+def test_a_dropped_frame_jump_is_lost_once_then_recovered_and_never_mapped(tmp_path):
+    """Ten frames missing from a camera moving 1.2 cm per frame: the frame after the gap is
+    13 cm away, beyond the 10 cm per-frame cap, so it is rejected; it must not become a
+    keyframe, and the next frame (cap: two frames' motion since the last good pose) must
+    be tracked again instead of every later frame being compared with the stale pose."""
+    path = tmp_path / "path.txt"
+    path.write_text("".join(f"{k / 30:.6f} {0.012 * k:.6f} 0 0 0 0 0 1\n" for k in range(40)))
+    seq = generate_sequence("static", n_frames=30, width=W, height=H, seed=0, camera_path=path)
+    cfg = load_config("synthetic", ["mapping.init_iters=30", "mapping.iters=10", "mapping.threaded=false"])
+    system = SlamSystem(cfg, seq.frames[0].intrinsics)
+    keyframes = []
+    system.bus.subscribe(lambda e: keyframes.append(e.frame) if isinstance(e, KeyframeAdded) else None)
+    kept = list(range(0, 6)) + list(range(16, 21))
+    events, errors = {}, {}
+    metrics = RunMetrics(use_lpips=False)
+    for k in kept:
+        f = seq.frames[k]
+        events[k] = system.process(f, [])
+        metrics.add_frame(f, events[k], None, [])
+        gt = np.linalg.inv(seq.frames[0].gt_pose_c2w) @ f.gt_pose_c2w
+        errors[k] = float(np.linalg.norm(events[k].pose_c2w[:3, 3] - gt[:3, 3]))
+    system.finish()
+    assert "tracking_rejected" in events[16].flags
+    assert np.allclose(events[16].pose_c2w, events[5].pose_c2w)      # the last good pose stands ...
+    assert not events[16].keyframe and 16 not in keyframes            # ... and is never mapped
+    assert "recovered" in events[17].flags
+    assert all("tracking_rejected" not in events[k].flags for k in kept[7:])
+    assert metrics.summary(1.0)["tracking"] == {"tracked": len(kept) - 1, "lost": 1, "recovered": 1}
+    before = max(errors[k] for k in range(1, 6))
+    assert max(errors[k] for k in kept[7:]) < before + 0.01, (errors, "tracked again to the error before the gap")

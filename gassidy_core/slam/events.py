@@ -47,7 +47,8 @@ FLAGS = (
     "segmenter_failed",   # the frame was processed with no objects
     "tracking_not_converged",  # the fine phase hit its iteration cap
     "fine_rejected",      # the fine phase's pose was implausible; the coarse phase's stands
-    "tracking_rejected",  # neither phase's pose was plausible; the previous pose stands
+    "tracking_rejected",  # neither phase's pose was plausible; the previous pose stands (no keyframe)
+    "recovered",          # tracked again after one or more rejected frames
     "gauss_newton_rejected",  # tracking.fine_solver gauss_newton: the alignment was not accepted
 )
 

@@ -449,6 +449,13 @@ class RunMetrics:
         self.exclusion.add(event.objects)
         self.motion.add(frame, event, instances)
 
+    def tracking_counts(self) -> dict[str, int]:
+        """Frames ``tracked`` (a pose was accepted), ``lost`` (rejected: the last good pose
+        stands and the frame is neither a keyframe nor mapped) and ``recovered`` (tracked
+        again after lost ones)."""
+        lost = self.flag_counts.get("tracking_rejected", 0)
+        return {"tracked": self.n_frames - lost, "lost": lost, "recovered": self.flag_counts.get("recovered", 0)}
+
     def images_due(self, frame_index: int) -> bool:
         """Is this frame one of those the image scores are taken on (every ``every``-th)?"""
         return self.images.due(frame_index)
@@ -495,6 +502,7 @@ class RunMetrics:
             "exclusion_by_class": self.exclusion.summary(),
             "motion_labels": self._motion_labels(),
             "flags": dict(self.flag_counts),
+            "tracking": self.tracking_counts(),
             "speed": {
                 "fps": n / wall_s if wall_s > 0 and n else None,
                 "wall_s": float(wall_s),

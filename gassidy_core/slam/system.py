@@ -62,12 +62,12 @@ UNCOVERED_ALPHA = 0.5  # rendered opacity below which the map does not cover a p
 GN_MIN_ALPHA = 0.95  # rendered opacity a pixel needs to serve as reference of the Gauss-Newton fine phase
 
 
-def _within_motion_cap(step: torch.Tensor) -> bool:
+def _within_motion_cap(step: torch.Tensor, frames: int = 1) -> bool:
     """Is the relative motion ``step`` [4, 4] finite and within what a hand-held camera
-    does between two frames (``CV_MAX_STEP_M``, ``CV_MAX_STEP_RAD``)?"""
+    does in ``frames`` frames (``CV_MAX_STEP_M``, ``CV_MAX_STEP_RAD`` each)?"""
     xi = se3_log(step)
-    return bool(torch.isfinite(xi).all()) and float(xi[:3].norm()) <= CV_MAX_STEP_M \
-        and float(xi[3:].norm()) <= CV_MAX_STEP_RAD
+    return bool(torch.isfinite(xi).all()) and float(xi[:3].norm()) <= CV_MAX_STEP_M * frames \
+        and float(xi[3:].norm()) <= CV_MAX_STEP_RAD * frames
 
 
 def keyframe_visible_uids(gmap: GaussianMap, visible: torch.Tensor, excluded: set[int]) -> torch.Tensor:
@@ -166,6 +166,9 @@ class SlamSystem:
         self.mapping_wall_ms = 0.0              # the mapping thread's time on finished jobs
         self.n_keyframes_mapped = 0             # keyframes whose Gaussians are in self.gaussians
         self.exposure = (0.0, 0.0)  # the last tracked frame's (log gain, bias), tracking.exposure
+        # Frames in a row whose tracking was rejected (their pose is the last good one's): the
+        # camera went on moving meanwhile, so the next frame may be that many steps away.
+        self._frames_lost = 0
         self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
         self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
         self._excluded_at_keyframe: dict[int, int] = {}  # per object: keyframe count when it was last excluded
@@ -422,9 +425,9 @@ class SlamSystem:
                               frames_until_return=st.frames_until_return if st else 0, state=state)
 
     def _plausible_step(self, T: torch.Tensor, T_prev: torch.Tensor, tf, exposure: tuple[float, float]) -> bool:
-        """Is ``T`` a believable pose after ``T_prev``: within the constant-velocity cap of
-        motion per frame, and no worse explained by the map than ``T_prev``?"""
-        if not _within_motion_cap(T.to(torch.float64) @ se3_inverse(T_prev)):
+        """Is ``T`` a believable pose after ``T_prev`` (the last tracked frame's): within the
+        cap of motion per frame since then, and no worse explained by the map than ``T_prev``?"""
+        if not _within_motion_cap(T.to(torch.float64) @ se3_inverse(T_prev), 1 + self._frames_lost):
             return False
         here = self.tracker.background_loss(self.gaussians, T, tf, exposure)
         before = self.tracker.background_loss(self.gaussians, T_prev, tf, exposure)
@@ -606,15 +609,24 @@ class SlamSystem:
                 # fr1/rpy frame 43 ran away to metres), so the previous pose stays.
                 if not torch.equal(coarse.T_w2c, T) and self._plausible_step(coarse.T_w2c, T_prev, tf,
                                                                              coarse.exposure):
-                    T = coarse.T_w2c
+                    T, exposure = coarse.T_w2c, coarse.exposure
                     flags.append("fine_rejected")
                 else:
-                    T = T_prev
+                    T, exposure = T_prev, self.exposure
                     flags.append("tracking_rejected")
                     log.warning("frame %d (%s): tracking result rejected (implausible motion); kept the previous "
                                 "pose", frame.index, frame.stem)
+            else:
+                exposure = fine.exposure
+            if "tracking_rejected" in flags:
+                self._frames_lost += 1
+            elif self._frames_lost:
+                flags.append("recovered")
+                log.info("frame %d (%s): tracked again after %d lost frame(s)", frame.index, frame.stem,
+                         self._frames_lost)
+                self._frames_lost = 0
             if cfg.tracking.exposure:
-                self.exposure = fine.exposure
+                self.exposure = exposure
             iters = (coarse.iterations, fine.iterations)
             if coarse.nonfinite or fine.nonfinite:
                 flags.append("nonfinite_loss")
@@ -627,10 +639,11 @@ class SlamSystem:
         T = nearest_rigid(T.to(torch.float64))
         pose_c2w = se3_inverse(T).numpy()
         self.poses_c2w.append(pose_c2w)
-        if self._wants_free_space and tf is not None:
+        lost = "tracking_rejected" in flags   # its pose is the last good one's: a guess
+        if self._wants_free_space and tf is not None and not lost:
             fine_level = tf if first else pyramid[0]
             self._depth_history.append((fine_level.depth_m.numpy(), T.numpy()))
-        self._previous = observed if (observed is not None and not (no_map and not first)) else None
+        self._previous = observed if (observed is not None and not (no_map and not first) and not lost) else None
         self.timestamps.append(frame.timestamp)
 
         # Keyframe: co-visibility of the map proper this view touched vs the last keyframe's.
@@ -642,7 +655,9 @@ class SlamSystem:
         if last_render is not None and not first and tf is not None:
             uncovered = uncovered_share(last_render.alpha.detach(), tf.depth_m, id_image, excluded)
         mapping_busy = self._map_job_frame is not None  # threaded: no new keyframe until its map is in
-        if mapping_busy:
+        if lost:   # never mapped at a guessed pose
+            kdec = KeyframeDecision(False, "tracking_lost", float("nan"), float("nan"), 0.0)
+        elif mapping_busy:
             kdec = KeyframeDecision(False, "mapping_busy", float("nan"), float("nan"), 0.0)
         elif first or not no_map:
             kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth, uncovered=uncovered)
