@@ -9,8 +9,8 @@ frames); "busy" starts ``--busy`` processes running ``while True: pass`` first a
 them after. Modes alternate (alone, busy, alone, busy, ...) so that a drift in machine
 load hits both alike. Per-frame time is read from ``decisions.jsonl`` (``timing_ms.total``);
 the first frame (the map's initialisation) is left out, keyframes are kept, and the
-figure is the median over frames, then the mean over repeats. The issue's target: beside
-one busy process, a frame costs at most 2.5x its time alone.
+figure is the median over frames, then the mean over repeats. The target: beside one
+busy process, a frame costs at most 2.5x its time alone (figures: docs/performance.md).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""Does a frame cost more late in a long run than early? (issue 11, target 3)
+"""Does a frame cost more late in a long run than early? (figures: docs/performance.md)
 
-    python benchmarks/long_run.py --frames 600 --json docs/benchmarks/long_run.json
+    python benchmarks/long_run.py --frames 600
     python benchmarks/long_run.py --frames 600 --interleaved --json docs/benchmarks/long_run_interleaved.json
 
 Runs `SlamSystem` on the built-in synthetic walking scene (hand-held camera wobbling in
@@ -10,7 +10,7 @@ timing. Reports the mean frame time (``timing_ms.total``, which includes mapping
 keyframes of a sequential run) over frames 1-100 and over the last 100, their ratio
 (target: within 20 %), the Gaussian count along the run and the ATE.
 
-On a VM whose speed drifts by tens of per cent between minutes, one run's first and last
+On a machine whose speed drifts by tens of per cent between minutes, one run's first and last
 100 frames are minutes apart, so their ratio is partly the machine's drift.
 ``--interleaved`` times the two windows against each other instead: one system ("late")
 runs frames 0 .. N-101 untimed; a second ("early") starts on frame 0; then the two

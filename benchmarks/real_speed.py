@@ -1,5 +1,5 @@
 """Speed on a real sequence: fps, time per stage, the longest frame, ATE and exclusion rates,
-Gassidy and the static baseline on the same frames (issue 11).
+Gassidy and the static baseline on the same frames (figures: docs/performance.md).
 
     GASSIDY_DATA=../shared/data python benchmarks/real_speed.py --json docs/benchmarks/speed_crowd_320.json
     python benchmarks/real_speed.py --width 640 --height 480 --json docs/benchmarks/speed_crowd_640.json
@@ -18,8 +18,8 @@ first (the map's initialisation). ``excluded``: per class, the share of its (obj
 frame) sightings that were excluded; ``sightings``: per class, [excluded, seen] counts, the
 rates' numerators and denominators (a class seen in 5 frames moves its rate in steps of 20 %).
 ``calibration_ms``: :func:`app.bench.machine.kernel_speed_ms` just before and after the run,
-the machine's speed at the time (a fixed kernel workload; the 2-core VMs ran the same code
-up to twice as fast in one hour as in another): compare fps only between runs of similar
+the machine's speed at the time (a fixed kernel workload; the 2-core cloud machines ran the
+same code up to twice as fast in one hour as in another): compare fps only between runs of similar
 calibration.
 """
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""The README screenshot of the running viewer: the built-in walking scene at the README's
-size, run until frame N, paused, and photographed by headless Chromium.
+"""The README screenshot of the running viewer: the built-in walking scene at the viewer's
+default size, run until frame N, paused, and photographed by headless Chromium.
 
     python benchmarks/viewer_screenshot.py --frames 30 --out static/viewer_screenshot.png
 

@@ -1,4 +1,5 @@
-"""The viewer on a long synthetic run with headless browser tabs coming and going (issue 12).
+"""The viewer on a long synthetic run with headless browser tabs coming and going
+(figures: docs/performance.md).
 
     python benchmarks/viewer_soak.py --minutes 20 --tabs 3 --json docs/benchmarks/viewer_soak.json
     python benchmarks/viewer_soak.py --minutes 2 --tabs 2            # a quick look

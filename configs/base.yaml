@@ -47,7 +47,7 @@ dynamics:
                          # to exclude it again after it came back (one noisy verdict must not undo a return)
   filter: lifecycle      # lifecycle (the paper's table: new objects in use, out until 3 static frames) |
                          # evidence (each object's log-odds of moving, accumulated over its frames; a new
-                         # object is undecided, out of tracking, until shown static: on trial, see README)
+                         # object is undecided, out of tracking, until shown static: on trial, docs/experiments.md)
   evidence_decay: 0.7    # (0, 1]; evidence: the log-odds' decay per frame with evidence
   p_static: 0.3          # (0, 0.5); evidence: an object is used once its P(moving) is below this
   evidence_frames: 3     # >= 1; evidence: frames with evidence a new object needs before it is used
@@ -84,7 +84,7 @@ mapping:
   join_frames: 2         # >= 1; threaded + slam.deterministic: a keyframe's map is taken exactly this many
                          # frames later (waiting for it if need be)
   seed_explained: false  # keyframes seed 1 in downsample_keyframe of all usable pixels, also where the map
-                         # explains them already (SPEC 5); false: only where it does not (bounded map)
+                         # explains them already (the paper's reading); false: only where it does not
   explained_alpha: 0.95  # (0, 1]; a keyframe pixel is explained (no new Gaussian) when the map renders it more
                          # opaque than this and within 5 % of its depth
   max_density: 1.5       # >= 0; keyframes seed no pixel whose cell already holds this many times the first

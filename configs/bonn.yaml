@@ -1,4 +1,4 @@
-# BONN RGB-D Dynamic: denser depth, so the map is seeded more sparsely (SPEC §3: 64 / 256).
+# BONN RGB-D Dynamic: denser depth, so the map is seeded more sparsely (docs/design.md §3: 64 / 256).
 inherit_from: base.yaml
 
 mapping:

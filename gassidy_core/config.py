@@ -297,8 +297,8 @@ class TrackingConfig(_Section):
     )
     fine_max_iters: int = _field(100, "iteration cap of the fine phase", range=(0, None))
     # 4e-4 (a 0.4 mm / 0.02 deg step) with the warm start below: crowd 3.47 cm against 3.57
-    # (2e-4, fresh Adam), fr1/rpy 5.01 against 9.26, 20 fine iterations against 29 (README
-    # "Speed on the real crowd slice"). 2e-4 was within 0.1 cm of 1e-4 on synthetic walking.
+    # (2e-4, fresh Adam), fr1/rpy 5.01 against 9.26, 20 fine iterations against 29
+    # (docs/design.md §4). 2e-4 was within 0.1 cm of 1e-4 on synthetic walking.
     fine_tol: float = _field(
         4e-4, "the fine phase stops when the pose update norm falls below this", **_POSITIVE
     )
@@ -444,9 +444,9 @@ class MappingConfig(_Section):
         "(waiting for it if need be), so that every run gives the same result; 1 = the next frame", range=(1, None)
     )
     seed_explained: bool = _field(
-        False, "on keyframes, seed 1 in downsample_keyframe of all usable pixels (SPEC section 5), also where the "
-        "map already explains the view; false = only where it does not (at downsample_first), so the map "
-        "grows with new surface only",
+        False, "on keyframes, seed 1 in downsample_keyframe of all usable pixels (the paper's reading, "
+        "docs/design.md §5), also where the map already explains the view; false = only where it does not "
+        "(at downsample_first), so the map grows with new surface only",
     )
     explained_alpha: float = _field(
         0.95, "a keyframe pixel is explained by the map (no new Gaussian there) when the map renders it at "
@@ -454,7 +454,7 @@ class MappingConfig(_Section):
     )
     # 1.5 with probation copies at the first frame's density (below): the 600-frame long run's
     # map stops growing at ~24k Gaussians from frame 300 on (34k without), crowd 2.82 cm
-    # (2.66 without), fr1/rpy 4.97 (5.02) with half the Gaussians (README, round 6).
+    # (2.66 without), fr1/rpy 4.97 (5.02) with half the Gaussians (docs/design.md §5).
     max_density: float = _field(
         1.5, "keyframes seed no pixel whose cell (twice the first frame's grid step) already holds this many "
         "times the first frame's seeding density of Gaussians on the observed surface; bounds the map on a "
@@ -463,7 +463,8 @@ class MappingConfig(_Section):
     init_fill: bool = _field(
         True, "after the first frame's fit, seed it once more where its own map leaves it unexplained and "
         "not max_density-crowded (the keyframe rule, on a grid offset by half a step), and fit again; "
-        "false = the first frame seeded once, as SPEC section 3 reads (the first keyframe then doubles the map)",
+        "false = the first frame seeded once, as the paper reads (docs/design.md §3; the first keyframe then "
+        "doubles the map)",
     )
     probation_downsample: int = _field(
         0, "keep one in this many pixels of a 640x480 frame (scaled like downsample_first) when re-seeding "
@@ -473,7 +474,8 @@ class MappingConfig(_Section):
     reseed_excluded: bool = _field(
         True, "on keyframes, re-seed excluded objects from their current pixels as probation Gaussians "
         "(hidden from tracking and from other views), so an object that stopped can be judged static "
-        "again and return; false = SPEC section 5 read literally (no Gaussians from dynamic pixels)",
+        "again and return; false = the paper read literally (no Gaussians from dynamic pixels, "
+        "docs/design.md §5)",
     )
     carve_margin_m: float = _field(
         0.15, "on keyframes, remove Gaussians the sensor sees through: in front of every observed depth "

@@ -1,10 +1,10 @@
-"""Bad input through the real `gassidy run`, end to end (SPEC §9).
+"""Bad input through the real `gassidy run`, end to end (docs/design.md §9).
 
 One small sequence is written by `gassidy synth` per module, then copied and broken in one
 way per case. Every case checks three things:
 
 1. a message that names the file / frame / key and what is wrong;
-2. the exit code: 2 (bad input, app/cli.py) where the run cannot go on, 0 where SPEC §9
+2. the exit code: 2 (bad input, app/cli.py) where the run cannot go on, 0 where docs/design.md §9
    says it goes on, with the frame flagged in decisions.jsonl;
 3. the outputs: every frame finished before the fault has its trajectory.txt and
    decisions.jsonl line, all lines complete and readable.
@@ -443,7 +443,7 @@ def test_nan_depth_from_a_dataset_counts_as_invalid(seq, tmp_path, capsys, caplo
     decisions = assert_frames_kept(out, rgb_stamps(seq)[:N_RUN])   # NaN reached no pose: all lines finite
     assert [("no_valid_depth" in d["flags"]) for d in decisions] == [False, False, True, False]
     assert f"frame 2 ({rgb_file(seq, 2).stem}): no valid depth" in caplog.text
-    # lambda_a = lo + (up - lo) * r with NaN and 0 both invalid (SPEC §2, §4), from the frame itself
+    # lambda_a = lo + (up - lo) * r with NaN and 0 both invalid (docs/design.md §2, §4), from the frame itself
     loss = load_config(out / "config.yaml").loss
     lo, up = loss.lambda_lo, loss.lambda_up
     depth = opened[0][1].depth_m

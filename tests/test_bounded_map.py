@@ -1,9 +1,9 @@
 """Keyframes seed only the pixels the map does not explain (``Mapper.unexplained``: opacity
 above ``mapping.explained_alpha`` and depth within 5 %). How far that bounds the map
-depends on the threshold (issue 11, target 3): at 0.5 a room seen again and again from a
+depends on the threshold (the long run's bound, docs/performance.md): at 0.5 a room seen again and again from a
 wobbling camera adds next to nothing after the first frame; at the default 0.95 the
 first frame's fitted map leaves many pixels between the two, and keyframes keep filling
-them. ``mapping.max_density`` (1.5 by default since round 6; 0 = off) stops seeding where
+them. ``mapping.max_density`` (1.5 by default; 0 = off) stops seeding where
 a cell of the view already holds that many times the first frame's density. Each is
 asserted, so a change shows."""
 from __future__ import annotations
@@ -61,10 +61,10 @@ def test_a_static_room_seen_again_barely_grows_the_map_at_explained_alpha_half()
 
 
 def test_at_the_default_explained_alpha_keyframes_keep_filling_the_fitted_map(uncapped_room):
-    """What the long run's growth comes from (README, long run), without the density cap:
+    """What the long run's growth comes from (docs/performance.md, long runs), without the density cap:
     measured at 80x60, the first keyframe adds half as many as the first frame seeded and
     the map ends 90 % larger. If this stops holding, the threshold alone bounds the map:
-    update the README."""
+    update docs/design.md §5."""
     seeded, added, sizes = uncapped_room
     assert added[0] > 0.3 * seeded and sizes[-1] > 1.5 * seeded, (seeded, added, sizes)
 

@@ -57,8 +57,8 @@ def test_bonn_inherits_and_overrides() -> None:
 def test_probation_copies_are_seeded_at_the_first_frames_density(name) -> None:
     """probation_downsample 0 (every shipped config) seeds the probation copies at the
     first frame's density and follows downsample_first when that is changed (at four
-    times it, until round 6, a walker's copies were a sixth of the long run's map); an
-    explicit value wins."""
+    times it, a walker's copies were a sixth of the long run's map); an explicit value
+    wins."""
     m = load_config(name).mapping
     assert m.probation_downsample == 0 and m.probation_factor == m.downsample_first
     assert load_config(name, ["mapping.downsample_first=96"]).mapping.probation_factor == 96

@@ -1,6 +1,6 @@
 """The headless run: the synthetic dataset adapter, `gassidy run` and its output folder,
 metrics.json against independent references (evo, closed-form PSNR, scikit-image SSIM,
-brute-force precision / recall), and the faults of SPEC §9 (a throwing segmenter, a corrupt
+brute-force precision / recall), and the faults of docs/design.md §9 (a throwing segmenter, a corrupt
 PNG mid-sequence, Ctrl-C, bad --set keys, an unwritable output folder)."""
 from __future__ import annotations
 

@@ -7,8 +7,8 @@ short windows (skipped with the reason when ../shared is absent).
   YOLOv8n-seg through LiteRT: the people are excluded, and metrics.json carries the
   exclusion by class and the ghost share.
 
-Tolerances are the figures measured at the time of writing with some room (README "Real
-data"), so a regression in tracking, mapping or the decision fails them.
+Tolerances are the figures measured at the time of writing with some room (the README's
+results table), so a regression in tracking, mapping or the decision fails them.
 """
 from __future__ import annotations
 
@@ -62,10 +62,11 @@ def test_crowd_window_people_are_excluded_chairs_are_not(tmp_path):
     """25 frames from the moment a person walks across the office (frame 80 of the slice),
     segmented live by the shared model: the person is kept out of tracking and the map,
     chairs are not, and the tracker stays within a few centimetres. Measured when written:
-    person 0.8+ of settled pairs, ATE 2.3 cm, ghosts 6.6 %; this round person 1.0, ATE
-    1.67 cm, ghosts 6.6 % (the issue's target is 2 %, not met yet: README "Real data"), so
-    the ghost bound here only guards against worse. The map starts with the person in view,
-    the case that pruning all of a moved-on object's Gaussians at once lost (18.9 cm)."""
+    person 0.8+ of settled pairs, ATE 2.3 cm, ghosts 6.6 %; with probation copies pruned as
+    soon as an object is judged dynamic again, person 1.0, ATE 1.67 cm, ghosts 6.6 % (the
+    target is 2 %, not met on this window), so the ghost bound here only guards against
+    worse. The map starts with the person in view, the case that pruning all of a moved-on
+    object's Gaussians at once lost (18.9 cm)."""
     out = tmp_path / "crowd"
     assert main(["run", "--path", str(CROWD), "--seg-model", str(MODEL), "--set", "data.start=80", "--frames", "25",
                  "--quiet", "--out", str(out)]) == 0

@@ -1,6 +1,6 @@
 """End to end on synthetic sequences with exact poses and moving-object labels.
 
-Settings as in the README's measurements (benchmarks/slam.py): 60 frames at 160x120,
+Settings as in `gassidy bench --quick` and the viewer's built-in scene: 60 frames at 160x120,
 tracking at full processing size, a keyframe at least every 5 frames. One to two minutes per
 run on two cores; each sequence runs once per module.
 """
@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 SETTINGS = ["keyframes.max_gap=5", "tracking.resolution_scale=1.0"]
 # Every core: tracking and mapping give the same result on any thread count (tested in
 # test_map_worker.py); on one thread this pair of runs took 1.5x as long.
-SPEC_SEEDING = ["mapping.seed_explained=true", "mapping.threaded=false"]
+LITERAL_SEEDING = ["mapping.seed_explained=true", "mapping.threaded=false"]
 
 
 def run(variant: str, baseline: bool = False, frames: int = 60, sets: list[str] = ()):
@@ -51,25 +51,25 @@ def _id_of(classes: dict[int, str], name: str) -> int:
 
 
 @pytest.fixture(scope="module")
-def walking_spec_seeding():
-    return run("walking", sets=SPEC_SEEDING)
+def walking_literal_seeding():
+    return run("walking", sets=LITERAL_SEEDING)
 
 
 @pytest.fixture(scope="module")
-def walking_baseline_spec_seeding():
-    return run("walking", baseline=True, sets=SPEC_SEEDING)
+def walking_baseline_literal_seeding():
+    return run("walking", baseline=True, sets=LITERAL_SEEDING)
 
 
-def test_walking_beats_the_static_baseline(walking_spec_seeding, walking_baseline_spec_seeding):
+def test_walking_beats_the_static_baseline(walking_literal_seeding, walking_baseline_literal_seeding):
     """One distant walker covers 7 % of the view, so the baseline is hurt only a little.
-    With SPEC section 5's seeding (every keyframe seeds all usable pixels) and sequential
-    mapping: Gassidy 1.04 cm, baseline 1.49 cm (round 8's code, the same on one thread and
-    on two; 1.25 vs 1.47 in speed round 4, 1.40 vs 1.49 before the warm-started fine phase,
-    1.35 vs 1.51 before the fused tracking loss and the joint probation fit). With the default seeding (only where the map lacks
-    the surface or its colour, chosen on the real crowd slice) 1.49 vs 1.73 cm (the two
-    were level, 1.90 vs 1.75, before round 4).
+    With the paper's seeding (every keyframe seeds all usable pixels, docs/design.md §5) and
+    sequential mapping: Gassidy 1.04 cm, baseline 1.49 cm (the same on one thread and on
+    two; 1.40 vs 1.49 before the warm-started fine phase, 1.35 vs 1.51 before the fused
+    tracking loss and the joint probation fit). With the default seeding (only where the
+    map lacks the surface, chosen on the real crowd slice) 1.49 vs 1.73 cm (the two were
+    level, 1.90 vs 1.75, before the warm-started fine phase).
     The hard synthetic scene and the real crowd slice carry the claim."""
-    ate, base = walking_spec_seeding[0], walking_baseline_spec_seeding[0]
+    ate, base = walking_literal_seeding[0], walking_baseline_literal_seeding[0]
     assert ate < 0.95 * base, f"Gassidy {ate:.2f} cm vs baseline {base:.2f} cm"
 
 

@@ -126,8 +126,9 @@ def test_static_variant_has_a_segmented_chair_and_nothing_moves():
 
 
 def test_crowd_is_as_hard_as_tum_walking():
-    """The hard scene of the bench (issue 10, item 4): two or more people close to the
-    camera covering 20-40 % of the image, the camera at TUM walking speed (0.2-0.4 m/s)."""
+    """The hard scene of the bench (`gassidy bench --suite synthetic`): two or more people
+    close to the camera covering 20-40 % of the image, the camera at TUM walking speed
+    (0.2-0.4 m/s)."""
     seq = generate_sequence("crowd", n_frames=30, width=64, height=48, seed=0)
     people = [i for i, c in seq.instances_classes.items() if c == "person"]
     assert len(people) >= 2

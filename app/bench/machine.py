@@ -72,8 +72,8 @@ def kernel_speed_ms(n: int = 13000, threads: int = 2, iters: int = 40) -> float 
     """How fast this machine is right now: the median ms of one tracking-style iteration
     (the CPU kernel's forward and pose-only backward) on a fixed seeded scene of ``n``
     Gaussians at 160x120 on ``threads`` threads, the crowd slice's map size and tracking
-    resolution. The 2-core VMs this project is measured on ran the same code up to twice
-    as fast in one hour as in another, so speed records carry this figure, taken before and
+    resolution. The 2-core cloud machines Gassidy is measured on ran the same code up to
+    twice as fast in one hour as in another, so speed records carry this figure, taken before and
     after the run: fps compare only between runs of similar calibration. None without the
     kernel."""
     import statistics

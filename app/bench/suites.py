@@ -40,7 +40,7 @@ class Settings:
     overrides: tuple[str, ...]
 
 
-# The README's main job: 160x120 processing, tracking at that size, a keyframe at least
+# The quick look (the viewer's built-in size): 160x120 processing, tracking at that size, a keyframe at least
 # every 5 frames. 30 frames x 4 variants x (Gassidy + baseline) takes about 10 minutes
 # on 2 idle cores: a minute or so per run at the 0.5-0.6 frames/s that benchmarks/slam.py
 # measured at these settings.

@@ -1,4 +1,4 @@
-"""`gassidy-viewer`: the live viser viewer (SPEC §8). Entry point: :func:`main`.
+"""`gassidy-viewer`: the live viser viewer (docs/design.md §8). Entry point: :func:`main`.
 
 Modules: ``cli`` (arguments, main), ``session`` (the SLAM thread, RunControl, restart),
 ``history`` (the event inbox and the bounded per-frame history), ``views`` (panel

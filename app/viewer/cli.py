@@ -21,7 +21,7 @@ __all__ = ["main", "build_parser", "build_viewer", "viewer_config", "SYNTHETIC_D
 
 SYNTHETIC_DEFAULT = "synthetic/walking"
 #: The built-in scene at a processing size that is live on a 2-core CPU (about 0.5 frames/s,
-#: the README's main job); every --set given wins over these.
+#: the quick-look size of the README's first commands); every --set given wins over these.
 SYNTHETIC_SETS = ("data.width=160", "data.height=120", "tracking.resolution_scale=1.0", "keyframes.max_gap=5")
 #: Every live run: the tracker takes each keyframe's map as soon as the mapping thread has
 #: it, so no frame waits for mapping (headless runs join it at fixed frames, reproducibly).

@@ -3,7 +3,7 @@
 Model (3DGS / gsplat conventions, with OpenCV pixel centres at integer coordinates):
 
 - a Gaussian's camera-space mean is ``p = R_wc mu + t_wc``; it is culled when ``p_z <= near``;
-- its image covariance is ``Sigma_I = J R_wc Sigma_W R_wc^T J^T + eps2d * I`` (EWA, SPEC §3),
+- its image covariance is ``Sigma_I = J R_wc Sigma_W R_wc^T J^T + eps2d * I`` (EWA, docs/design.md §3),
   with J evaluated at a view direction clamped to 1.3x the half field of view;
 - at pixel centre x its alpha is ``min(0.99, sigmoid(o) * exp(-1/2 d^T Sigma_I^-1 d))``;
   alphas below 1/255 are skipped;

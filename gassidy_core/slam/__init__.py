@@ -1,4 +1,4 @@
-"""The SLAM core (SPEC §4–§5): losses, tracking with rendering loss flows, the dynamic-object
+"""The SLAM core (docs/design.md §4–§5): losses, tracking with rendering loss flows, the dynamic-object
 decision and its lifecycle table, keyframes, mapping and the per-frame loop.
 
 Import the modules directly (``from gassidy_core.slam.dynamics import classify``); this

@@ -1,4 +1,4 @@
-"""How another thread steers a running sequence (the viewer's controls, SPEC §8).
+"""How another thread steers a running sequence (the viewer's controls, docs/design.md §8).
 
 Information leaves the core only as events (:mod:`gassidy_core.slam.events`); requests
 come in only through a :class:`RunControl` handed to

@@ -1,5 +1,5 @@
 """Which objects are dynamic: rendering loss flows, the GMM decision and the lifecycle
-table (SPEC §4 steps 2–3, paper §III-C).
+table (docs/design.md §4 steps 2–3, paper §III-C).
 
 During the coarse tracking phase (K iterations optimising the pose on the background
 only) every component c — the background and each object — has a loss L_c,k per

@@ -1,4 +1,4 @@
-"""The typed events through which information leaves the SLAM core (SPEC §8).
+"""The typed events through which information leaves the SLAM core (docs/design.md §8).
 
 The core publishes dataclasses on an :class:`EventBus`; the output writers
 (``slam/outputs.py``) and the viewer subscribe. Nothing else reads the core's state, so
@@ -42,7 +42,7 @@ log = logging.getLogger("gassidy.events")
 
 #: The per-frame flags the core may raise (FrameProcessed.flags).
 FLAGS = (
-    "no_valid_depth",     # tracking fell back to the photometric loss (SPEC §9)
+    "no_valid_depth",     # tracking fell back to the photometric loss (docs/design.md §9)
     "nonfinite_loss",     # a pose update was rejected because the loss was not finite
     "segmenter_failed",   # the frame was processed with no objects
     "tracking_not_converged",  # the fine phase hit its iteration cap
@@ -55,7 +55,7 @@ FLAGS = (
 
 @dataclass
 class ObjectDecision:
-    """One object's dynamic decision in one frame (SPEC §4 steps 2-3)."""
+    """One object's dynamic decision in one frame (docs/design.md §4 steps 2-3)."""
 
     id: int                   # persistent instance id (never 0)
     class_name: str

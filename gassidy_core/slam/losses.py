@@ -1,4 +1,4 @@
-"""The rendering losses of tracking and mapping (SPEC §4, §5; paper §III-C).
+"""The rendering losses of tracking and mapping (docs/design.md §4, §5; paper §III-C).
 
 On a pixel set P::
 
@@ -14,7 +14,7 @@ exactly the signal that the map is missing there.
 Conventions shared by every function here:
 
 - a set with no valid depth pixel falls back to the photometric term (its lambda is 1),
-  so a frame without depth is still tracked (SPEC §9);
+  so a frame without depth is still tracked (docs/design.md §9);
 - everything is computed with segment sums (``index_add_`` or one matrix product) in a
   single pass over the pixels: these run every tracking iteration. On the CPU, an id
   image's sums (the tracker's case) go through one compiled pass forward and one backward
@@ -60,7 +60,7 @@ def valid_depth(depth_m: Tensor) -> Tensor:
 
 
 def adaptive_lambda(depth_m: np.ndarray | Tensor, lo: float, up: float) -> float:
-    """The adaptive photometric weight ``lambda_a = lo + (up - lo) * r`` (SPEC §4).
+    """The adaptive photometric weight ``lambda_a = lo + (up - lo) * r`` (docs/design.md §4).
 
     depth_m: np.ndarray | Tensor  # [H, W] metres; 0, NaN (and <= 0, inf) are invalid
     r is the fraction of invalid depth pixels, so a frame with holes leans on colour.
@@ -240,7 +240,7 @@ def component_losses(
     lam: float,
     object_ids: Sequence[int] | None = None,
 ) -> Tensor:
-    """The loss of the background and of every object, all at once (SPEC §4).
+    """The loss of the background and of every object, all at once (docs/design.md §4).
 
     rendered_rgb: Tensor    # [H, W, 3] in [0, 1], differentiable
     rendered_depth: Tensor  # [H, W] metres, differentiable
@@ -327,7 +327,7 @@ def masked_loss(
     id_image: Tensor | None = None,
     exclude_ids: Iterable[int] = (),
 ) -> Tensor:
-    """The mapping loss L_m: L over every pixel whose id is not in ``exclude_ids`` (SPEC §5).
+    """The mapping loss L_m: L over every pixel whose id is not in ``exclude_ids`` (docs/design.md §5).
 
     rendered_rgb, rendered_depth, rgb, depth: as in :func:`component_losses`
     id_image: Tensor | None  # [H, W] integer (0 = background); None = no objects

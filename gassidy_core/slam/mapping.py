@@ -1,4 +1,4 @@
-"""Mapping: seeding Gaussians from keyframes and optimising them over a window (SPEC §3, §5).
+"""Mapping: seeding Gaussians from keyframes and optimising them over a window (docs/design.md §3, §5).
 
 - :meth:`Mapper.initialize`: the first frame's valid pixels, down-sampled, become
   isotropic Gaussians (scale from the point spacing at the median depth, identity
@@ -375,11 +375,11 @@ class Mapper:
         return MappingStats(n_new, 0, pruned, iters, loss, (time.perf_counter() - t0) * 1e3)
 
     def add_keyframe(self, gmap: GaussianMap, kf: Keyframe, excluded_now: set[int]) -> MappingStats:
-        """Prune excluded objects, add new Gaussians, optimise the window (SPEC §5)."""
+        """Prune excluded objects, add new Gaussians, optimise the window (docs/design.md §5)."""
         t0 = time.perf_counter()
         n_dyn = gmap.prune(gmap.select_objects(excluded_now)) if excluded_now else 0
         n_carved = self.carve_free_space(gmap, kf)
-        # SPEC §5: Gaussians from the keyframe's valid, non-dynamic pixels (1 in
+        # docs/design.md §5: Gaussians from the keyframe's valid, non-dynamic pixels (1 in
         # downsample_keyframe; mapping.seed_explained); plus, where the map does not explain
         # the view yet (new or disoccluded surface), the first frame's density, so such
         # regions are covered. Without seed_explained only the latter: the map grows with

@@ -1,4 +1,4 @@
-"""The run's output folder (SPEC §7), written as the run goes so a crash keeps every
+"""The run's output folder (docs/design.md §7), written as the run goes so a crash keeps every
 finished frame.
 
 Files in ``out_dir``:

@@ -5,7 +5,7 @@ from its own thread): frames -> segmenter -> :class:`~gassidy_core.slam.system.S
     ds = dataset_from_config("synthetic/walking", cfg)
     summary = run_sequence(ds, default_segmenter(ds), cfg, "out/run1")
 
-Faults (SPEC §9). An output folder that cannot be written fails before the first frame.
+Faults (docs/design.md §9). An output folder that cannot be written fails before the first frame.
 A segmenter that throws costs that frame its objects (flag ``segmenter_failed``, one log
 line). Ctrl-C or ``control.stop()`` ends the run cleanly (``interrupted``). A dataset error in
 the middle (a corrupt PNG at frame k) ends the run with ``error`` set and is re-raised as a

@@ -1,4 +1,4 @@
-"""The tracking loss at one pose and its gradient on the pose (SPEC §4; paper §III-C).
+"""The tracking loss at one pose and its gradient on the pose (docs/design.md §4; paper §III-C).
 
 Each tracking iteration evaluates every component's loss ``L_c`` (the background and each
 object, :func:`gassidy_core.slam.losses.component_losses`) from a pose ``T`` and an

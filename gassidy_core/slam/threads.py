@@ -5,8 +5,8 @@ tracking resolution), so libgomp's threads spin between them instead of sleeping
 is the fastest way to run alone, and the slowest beside another busy process: a thread
 spins on a core the other process wants while its partner waits to be scheduled (measured
 on 2 cores: a frame 5.6x its time alone beside one ``while True: pass``). Sleeping waits
-(``OMP_WAIT_POLICY=PASSIVE``) cure that but cost 15-35 % alone (README "Speed under
-contention").
+(``OMP_WAIT_POLICY=PASSIVE``) cure that but cost 15-35 % alone (docs/performance.md,
+"Beside other processes").
 
 So the team size follows the machine. :class:`CpuShare` reads, between frames, how many
 cores processes other than this one kept busy since the last look (``/proc/stat`` minus
