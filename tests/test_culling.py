@@ -3,6 +3,8 @@ is culled draws nothing, from the pose and from poses within the margin, so the 
 and the fits are those of the whole map."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -134,3 +136,25 @@ def test_the_probation_fit_on_the_boxes_is_the_fit_on_the_whole_view(monkeypatch
     for name, t in whole.parameters().items():             # ... and gave the same map
         assert torch.equal(t, getattr(boxed, name)), name
     assert not torch.equal(whole.colors[len(gmap):], whole.colors[len(gmap):].mean(0).expand(n_new, 3))
+
+
+def test_a_phase_that_leaves_the_margin_culls_again_and_draws_the_whole_map():
+    """The frame was seen turned 15 degrees from the start pose, beyond the 12 the start's
+    subset is good for: as the phase turns there it must cull again, so that Gaussians the
+    start's subset left out (they reach the image only from the new pose) are drawn."""
+    from gassidy_core.slam.tracking import Tracker, make_tracking_frame
+
+    gmap = scattered_map(seed=3)
+    T_seen = se3_exp(torch.tensor([0.0, 0.0, 0.0, 0.0, math.radians(15.0), 0.0], dtype=torch.float64)).float()
+    seen = render_map(gmap, T_seen, K)
+    rgb = (seen.color.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+    depth = (seen.depth * (seen.alpha > 0.5)).numpy().astype(np.float32)
+    tf = make_tracking_frame(rgb, depth, np.zeros(depth.shape, np.int32), [], K, 0.9, 1.0)
+    cfg = load_config("synthetic", ["tracking.coarse_iters=100", "tracking.exposure=false"]).tracking
+    phase = Tracker(cfg, RenderSettings())._optimise(gmap, torch.eye(4, dtype=torch.float64), tf, np.ones(1),
+                                                     cfg.coarse_iters, tol=None)
+    turned = float(torch.linalg.matrix_norm(phase.T_w2c[:3, :3] - torch.eye(3, dtype=torch.float64)))
+    assert turned > 2 * math.sin(math.radians(12.0) / 2) * math.sqrt(2), "the phase stayed in the margin: the test shows nothing"
+    culled_at_start = ~in_view(gmap.means, gmap.log_scales, torch.eye(4), K)
+    drawn = phase.last_render.visible_counts > 0          # indexed like the whole map
+    assert bool((drawn & culled_at_start).any())

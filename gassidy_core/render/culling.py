@@ -24,6 +24,15 @@ TRANSLATION_M = 0.05               # ... and move this far (tracking rejects mor
 SIGMAS = 3.33                      # alpha = opacity * exp(-d^2 / 2) >= 1/255 needs d <= 3.33 sigma
 
 
+def within_cull_margin(xi, rotation_rad: float = ROTATION_RAD, translation_m: float = TRANSLATION_M) -> bool:
+    """Is the pose ``exp(xi) @ T`` (xi = (rho, phi) [6], left perturbation of the pose a
+    subset was culled at) still inside :func:`in_view`'s margin? The camera turns by |phi|
+    and its centre moves by |V(phi) rho|, which is |rho| to first order; 80 % of each
+    margin is allowed, to stay on the safe side of that approximation."""
+    rho, phi = xi[:3], xi[3:6]
+    return float((rho * rho).sum()) ** 0.5 <= 0.8 * translation_m and float((phi * phi).sum()) ** 0.5 <= 0.8 * rotation_rad
+
+
 def _camera_balls(means: Tensor, log_scales: Tensor, viewmat: Tensor) -> tuple[Tensor, Tensor]:
     """(p [N, 3], r [N]): each Gaussian's mean in the camera frame of ``viewmat`` and the
     radius of its alpha >= 1/255 ball (``SIGMAS`` of its largest axis), detached."""

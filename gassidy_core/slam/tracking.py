@@ -1,4 +1,4 @@
-"""Camera tracking with rendering loss flows (SPEC §4 steps 1 and 4).
+"""Camera tracking with rendering loss flows (docs/design.md §4 steps 1 and 4).
 
 The pose is a world-to-camera transform ``T``; each phase optimises a tangent vector
 ``xi = (rho, phi)`` applied on the left, ``exp(xi) @ T_start`` (Adam, separate learning
@@ -29,7 +29,7 @@ from gassidy_core.data.resize import downscale_depth
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_exp_np
 from gassidy_core.render import RenderOutput, RenderSettings
-from gassidy_core.render.culling import ViewSubset
+from gassidy_core.render.culling import ViewSubset, within_cull_margin
 from gassidy_core.slam.adam import Adam
 from gassidy_core.slam.dynamics import LossFlows
 from gassidy_core.slam.losses import PixelSets, pixel_sets
@@ -133,9 +133,7 @@ class Tracker:
         good = state.copy()  # last pose (and exposure) whose loss was finite
         converged = nonfinite = False
         # The Gaussians that can reach the view from around the start pose, once per phase.
-        subset = ViewSubset(gmap, T_start.to(torch.float32), frame.intrinsics)
-        objective = pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
-                              self.render_settings, self.cfg.exposure)
+        subset, objective = self._objective(gmap, T_start_np, frame)
         used = weights > 0
 
         it = 0
@@ -152,7 +150,7 @@ class Tracker:
                 break
             if np.isnan(driving).all():
                 break  # no pixel of the driving components: nothing to optimise on
-            good = state.copy()
+            good, good_start = state.copy(), T_start_np
             g_xi, g_expo = objective.gradient(weights)
             grad = np.concatenate([g_xi, g_expo])
             if not np.isfinite(grad).all():
@@ -166,16 +164,29 @@ class Tracker:
             if tol is not None and float(np.linalg.norm(state[:6] - good[:6])) < tol:
                 converged = True
                 break
+            if not within_cull_margin(state[:6]):
+                # The pose left the margin the subset was culled for: cull again around it,
+                # so the Gaussians at the image's edge that it now sees are drawn.
+                T_start_np = se3_exp_np(state[:6]) @ T_start_np
+                state[:6] = 0.0
+                subset, objective = self._objective(gmap, T_start_np, frame)
         # A phase that ran out normally keeps its last step; one that hit a non-finite loss
         # falls back to the last pose with a finite loss.
-        final = good if (nonfinite or not history) else state
-        T = torch.from_numpy(se3_exp_np(final[:6]) @ T_start_np)
+        final, start = (good, good_start) if (nonfinite or not history) else (state, T_start_np)
+        T = torch.from_numpy(se3_exp_np(final[:6]) @ start)
         losses = np.stack(history) if history else np.zeros((0, weights.size))
         last_render = objective.output
         if last_render is not None:
             last_render = subset.whole_map_output(last_render)
         return PhaseResult(T, it, losses, converged, nonfinite, last_render,
                            (time.perf_counter() - t0) * 1e3, (float(final[6]), float(final[7])), optim)
+
+    def _objective(self, gmap: GaussianMap, T_start_np: np.ndarray, frame: TrackingFrame):
+        """(subset, pose loss): the Gaussians that can reach the view from around
+        ``T_start_np`` (world-to-camera) and the loss over poses relative to it."""
+        subset = ViewSubset(gmap, torch.from_numpy(T_start_np).to(torch.float32), frame.intrinsics)
+        return subset, pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
+                                 self.render_settings, self.cfg.exposure)
 
     def background_loss(self, gmap: GaussianMap, T_w2c: Tensor, frame: TrackingFrame,
                         exposure: tuple[float, float] = (0.0, 0.0)) -> float:
