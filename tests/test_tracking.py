@@ -25,7 +25,7 @@ def static_map():
     f = generate_sequence("static", n_frames=1, width=W, height=H, seed=1).frames[0]
     # 64 at 640x480 = 4 pixels per Gaussian here. One seeding pass (no init_fill): the
     # tests below are about the tracker on a map fitted to one frame; with the fill's
-    # denser map the second case ends at 0.68 cm instead of under 0.5 (README, round 7).
+    # denser map the second case ends at 0.68 cm instead of under 0.5.
     cfg = load_config("synthetic", ["mapping.downsample_first=64", "tracking.resolution_scale=1.0",
                                     "mapping.init_fill=false"])
     T_gt = se3_inverse(torch.as_tensor(f.gt_pose_c2w))

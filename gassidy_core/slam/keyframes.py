@@ -1,5 +1,5 @@
 """Keyframe selection: co-visibility with the last keyframe, plus the GS-SLAM translation
-and gap checks so that fast motion still makes keyframes (SPEC §4 step 5, paper §III-C).
+and gap checks so that fast motion still makes keyframes (docs/design.md §4 step 5, paper §III-C).
 
 A frame is a keyframe when any of these holds (all are reported in the decision):
 
@@ -107,7 +107,7 @@ class KeyframeSelector:
     """Decides keyframes frame by frame; remembers the last keyframe's visible set and pose.
 
     ``decide`` commits: when it returns a keyframe, that frame becomes the reference of
-    the next calls. Defaults are SPEC §4 step 5 / GS-SLAM (``KeyframeConfig``).
+    the next calls. Defaults are docs/design.md §4 step 5 / GS-SLAM (``KeyframeConfig``).
     """
 
     def __init__(self, iou_max: float = 0.8, oc_min: float = 0.2, translation_frac: float = 0.08, max_gap: int = 30,

@@ -1,4 +1,4 @@
-"""The content of a run's ``metrics.json`` (SPEC §7), collected frame by frame.
+"""The content of a run's ``metrics.json`` (docs/design.md §7), collected frame by frame.
 
 :class:`RunMetrics` is fed each processed frame (``add_frame``) and assembles the summary
 at the end; its parts work on their own too, so the viewer can keep a live table:
@@ -51,7 +51,7 @@ __all__ = [
     "static_pixel_mask", "ghost_fraction", "trajectory_metrics", "as_eval_trajectory", "lpips_unavailable_reason",
 ]
 
-IMAGE_EVERY = 5  # frames between image-quality evaluations (SPEC §7)
+IMAGE_EVERY = 5  # frames between image-quality evaluations (docs/design.md §7)
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -1,4 +1,4 @@
-"""The per-frame loop (SPEC §4-§6): a frame and its instances in, a pose and decisions out.
+"""The per-frame loop (docs/design.md §4-§6): a frame and its instances in, a pose and decisions out.
 
 For each frame: adaptive lambda from the invalid-depth fraction -> coarse tracking on the
 background (recording every component's loss flow) -> GMM decision -> lifecycle table ->
@@ -320,7 +320,7 @@ class SlamSystem:
         ``tracking.previous_frame_weight``. The map bounds the drift; the previous frame
         is an unbiased picture of the same surfaces (the map's rendered depth sits a few
         millimetres in front of what it was fitted to), so together they are better than
-        either (measured: README "Real data"). A rejected alignment keeps ``T_start``."""
+        either (measured: docs/experiments.md). A rejected alignment keeps ``T_start``."""
         t = self.cfg.tracking
         with torch.no_grad():
             ref = render_map(self.gaussians, T_start.to(torch.float32), tf.intrinsics, self.render_settings)
