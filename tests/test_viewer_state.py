@@ -672,3 +672,17 @@ def test_status_shows_tracking_and_mapping_rates():
     fresh = RunHistory()
     fresh.ingest(events[:3])
     assert fresh.mapping_rate() is None and "mapping" not in status_markdown(fresh, shown=None, state="running")
+
+
+def test_status_counts_frames_lost_and_recovered():
+    history = RunHistory()
+    events = [(0.0, run_started(6))] + [(0.1 * i, frame_event(i, images=False)) for i in range(6)]
+    history.ingest(events)
+    assert "lost" not in status_markdown(history, shown=None, state="running")   # said only when it happens
+    flagged = RunHistory()
+    for _, ev in events[1:]:
+        ev.flags = {2: ["tracking_rejected"], 3: ["tracking_rejected"], 4: ["recovered"]}.get(ev.frame, [])
+    flagged.ingest(events)
+    assert "tracking lost on 2 frame(s), recovered 1 time(s)" in status_markdown(flagged, shown=None, state="running")
+    flagged.ingest([(1.0, run_started(6))])                                     # a new run starts the count over
+    assert "lost" not in status_markdown(flagged, shown=None, state="running")

@@ -241,6 +241,8 @@ class RunHistory:
         self.finished: RunFinished | None = None
         self.snapshot: MapSnapshot | None = None
         self.n_gaussians = 0
+        self.frames_lost = 0        # frames whose tracking was rejected (the last good pose stands)
+        self.frames_recovered = 0   # frames tracked again after lost ones
 
     # ------------------------------------------------------------------ ingest
 
@@ -288,6 +290,8 @@ class RunHistory:
             total_ms=float(ev.timing_ms.get("total", float("nan"))), ate_cm_so_far=ev.ate_cm_so_far,
             n_gaussians=int(ev.n_gaussians), n_keyframes=int(ev.n_keyframes), flags=list(ev.flags),
             params_changed=list(ev.params_changed), arrival_s=arrival)
+        self.frames_lost += "tracking_rejected" in rec.flags
+        self.frames_recovered += "recovered" in rec.flags
         img = ev.images
         if img is not None:
             if img.rgb is not None:

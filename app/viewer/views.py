@@ -99,7 +99,7 @@ def decisions_markdown(rec: FrameRecord | None) -> str:
 def status_markdown(history: RunHistory, *, shown: FrameRecord | None, state: str, error: str | None = None,
                     overhead_note: str = "") -> str:
     """The status line: frame i / N, tracking fps, mapping keyframes/s, #Gaussians,
-    #keyframes, ATE so far, run state."""
+    #keyframes, ATE so far, frames lost / recovered (when any), run state."""
     n, total = history.n_processed, history.info.n_frames
     last = history.frame_at(n - 1) if n else None
     parts = [f"**{state}**", f"frame {n} / {total}" if total else f"frame {n}"]
@@ -114,6 +114,8 @@ def status_markdown(history: RunHistory, *, shown: FrameRecord | None, state: st
         parts.append(f"{last.n_keyframes} keyframes")
         if last.ate_cm_so_far is not None and math.isfinite(last.ate_cm_so_far):
             parts.append(f"ATE {last.ate_cm_so_far:.2f} cm")
+    if history.frames_lost:
+        parts.append(f"tracking lost on {history.frames_lost} frame(s), recovered {history.frames_recovered} time(s)")
     text = " · ".join(parts)
     if shown is not None and last is not None and shown.position != last.position:
         text += f"  \nshowing frame {shown.frame} (history)"
