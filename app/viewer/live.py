@@ -20,6 +20,7 @@ from pathlib import Path
 
 from app.viewer.export import export_file
 from app.viewer.history import EventInbox, RunHistory, decode_image
+from app.viewer.panels import Panels
 from app.viewer.scene import SceneView, Throttle
 from app.viewer.session import SlamSession
 from app.viewer.views import status_markdown
@@ -56,8 +57,6 @@ class LiveViewer:
         self.period_s = 1.0 / float(max_rate_hz)
         self.map_throttle = Throttle(map_interval_s)
         self.scene = SceneView(self.server)
-        from app.viewer.panels import Panels
-
         self.panels = Panels(self.server, self)
         self._lock = threading.Lock()
         self._flush_lock = threading.Lock()

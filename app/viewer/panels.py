@@ -9,7 +9,8 @@ SLAM thread. A server-side assignment of a value also fires the callbacks, with
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -19,9 +20,9 @@ from app.viewer.views import MASK_LEGEND, decisions_markdown, loss_flow_plot, ma
 from gassidy_core.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from app.viewer.live import LiveViewer
+    from app.viewer.session import SlamSession
 
-__all__ = ["Panels", "THETA_LABEL", "segmentation_banner"]
+__all__ = ["Panels", "PanelHost", "THETA_LABEL", "segmentation_banner"]
 
 log = logging.getLogger("gassidy.viewer")
 
@@ -57,8 +58,31 @@ def _side_by_side(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray:
     return np.ascontiguousarray(out)
 
 
+class PanelHost(Protocol):
+    """What the panels ask of the viewer that owns them (:class:`app.viewer.live.LiveViewer`
+    is one): the session to read and send requests to, and the display requests of the GUI
+    callbacks. The panels take this rather than the viewer class, so the viewer imports the
+    panels and never the other way round."""
+
+    session: SlamSession
+
+    def restart(self) -> None: ...
+
+    def wake(self) -> None: ...
+
+    def show_position(self, position: int) -> int: ...
+
+    def set_follow(self, follow: bool) -> None: ...
+
+    def set_excluded_mode(self, mode: str) -> None: ...
+
+    def set_show_gt(self, visible: bool) -> None: ...
+
+    def export(self, what: str) -> Path: ...
+
+
 class Panels:
-    def __init__(self, server, app: LiveViewer) -> None:
+    def __init__(self, server, app: PanelHost) -> None:
         self.server, self.app = server, app
         gui = server.gui
         cfg = app.session.current_config()

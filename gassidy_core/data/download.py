@@ -22,7 +22,6 @@ import http.client
 import lzma
 import os
 import re
-import shlex
 import shutil
 import sys
 import tarfile
@@ -35,7 +34,14 @@ from typing import Callable
 from urllib.error import HTTPError, URLError
 from urllib.request import Request, urlopen
 
-from gassidy_core.data.registry import SEQUENCES, default_data_root, resolve, sequence_folder, short_name
+from gassidy_core.data.registry import (  # download_command: made there, still importable from here
+    SEQUENCES,
+    default_data_root,
+    download_command,
+    resolve,
+    sequence_folder,
+    short_name,
+)
 from gassidy_core.data.tum import read_associations, read_file_list, read_groundtruth
 from gassidy_core.errors import DatasetError
 
@@ -104,12 +110,6 @@ def archive_for(name: str, base_url: str | None = None) -> Archive:
         url = f"{base.rstrip('/')}/{url.rsplit('/', 1)[-1]}"
     size, md5 = KNOWN_ARCHIVES.get(url.rsplit("/", 1)[-1], (None, None))
     return Archive(str(name), folder, url, size, md5)
-
-
-def download_command(name: str, data_root: str | Path | None = None) -> str:
-    """The exact shell command that downloads ``name`` into the data root (for messages)."""
-    root = default_data_root(data_root)
-    return f"gassidy download {shlex.quote(str(name))} --data-root {shlex.quote(str(root))}"
 
 
 def all_archives() -> list[Archive]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import shlex
 from pathlib import Path
 from typing import Callable
 
@@ -151,10 +152,17 @@ def resolve(name_or_path: str | Path, data_root: str | Path | None = None) -> Pa
         looked = ", ".join(str(c) for c in candidates)
         err = DatasetError(f"{err} (looked at: {looked}; data root from data_root, $GASSIDY_DATA or ./data)")
     if folder is not None:
-        from gassidy_core.data.download import download_command
         err = DatasetError(f"{err}. To fetch it, run: {download_command(text, root)} "
                            "(or add --download to gassidy run / gassidy-viewer)")
     raise err
+
+
+def download_command(name: str, data_root: str | Path | None = None) -> str:
+    """The exact shell command that downloads ``name`` into the data root (for messages;
+    :mod:`gassidy_core.data.download` does the downloading and imports this module, so the
+    command line is made here)."""
+    root = default_data_root(data_root)
+    return f"gassidy download {shlex.quote(str(name))} --data-root {shlex.quote(str(root))}"
 
 
 def open_dataset(name_or_path: str | Path, data_root: str | Path | None = None, **options) -> Dataset:
