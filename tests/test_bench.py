@@ -1,7 +1,8 @@
 """`gassidy bench`: report.md / report.json structure, numbers equal to the runs' own
 metrics.json and to an ATE recomputed by evo from the written files, the ground truth
 behind the plots against the rendered labels, suite selection with absent TUM / BONN
-folders, a failing run, and the paper's numbers against the paper's LaTeX."""
+folders, a failing run, the results page the bench run writes (its parts, from fake
+reports, in tests/test_results_page.py), and the paper's numbers against the paper's LaTeX."""
 from __future__ import annotations
 
 import json
@@ -25,9 +26,11 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    """One tiny bench: synthetic/walking, Gassidy + baseline, 5 frames at 64x48."""
+    """One tiny bench: synthetic/walking, Gassidy + baseline, 5 frames at 64x48, writing its
+    results page to OUT/../docs/results.md."""
     out = tmp_path_factory.mktemp("bench") / "report"
-    rc = main(["bench", "--sequence", "synthetic/walking", "--frames", str(FRAMES), *FAST_ARGS, "--out", str(out)])
+    rc = main(["bench", "--sequence", "synthetic/walking", "--frames", str(FRAMES), *FAST_ARGS, "--out", str(out),
+               "--results-page", str(out.parent / "docs" / "results.md")])
     report = json.loads((out / "report.json").read_text())
     return rc, out, report
 
@@ -63,6 +66,47 @@ def test_report_holds_tables_machine_commit_config_and_plots(bench):
     for rel in seq["plots"].values():
         assert (out / rel).read_bytes()[:8] == PNG_MAGIC
         assert f"]({rel})" in md
+
+
+def test_bench_writes_its_section_of_the_results_page(bench):
+    """The tiny bench above, run with --results-page: its section holds the commit and the
+    clean / dirty marker, the machine, the kernel calibration, the date, the command and the
+    sequence's table with the numbers of report.json; the plots are copied beside the page."""
+    from app.bench.report import fmt_number
+    from app.bench.results_page import PREAMBLE, section_id, sections
+
+    rc, out, r = bench
+    assert rc == 0
+    page = out.parent / "docs" / "results.md"
+    text = page.read_text()
+    assert text.startswith(PREAMBLE)
+    assert section_id(r) == "synthetic-full" and list(sections(text)) == ["synthetic-full"]
+    body = sections(text)["synthetic-full"]
+    g = r["git"]
+    if g["commit"]:
+        assert f"- commit: `{g['commit']}` ({'dirty tree' if g['dirty'] else 'clean tree'}" in body
+    assert r["machine"]["cpu"] in body and r["created"] in body
+    assert f"```\n{r['command']}\n```" in body and "--results-page" in r["command"]
+    cal = r["calibration_ms"]
+    assert isinstance(cal, list) and len(cal) == 2
+    if cal[0] is not None:
+        assert 0 < cal[0] < 10_000 and f"{cal[0]:.1f} ms before the runs" in body
+    assert r["settings"]["departures"][:2] == ["--sequence synthetic/walking", f"--frames {FRAMES}"]
+    assert "**not the suite's own run**: `--sequence synthetic/walking`" in body
+    runs = r["sequences"][0]["runs"]
+    assert "### `synthetic/walking`" in body
+    for label, key in (("ATE RMSE (cm)", "ate_rmse_cm"), ("ATE Std (cm)", "ate_std_cm")):
+        cells = [fmt_number(runs[m]["trajectory"][key]) for m in ("gassidy", "baseline")]
+        assert f"| {label} | {cells[0]} | {cells[1]} |" in body
+    assert f"| fps | {runs['gassidy']['speed']['fps']:.3f} | {runs['baseline']['speed']['fps']:.3f} |" in body
+    dec = runs["gassidy"]["decisions"]
+    assert f"| exclusions: TP / FP / FN | {dec['true_positives']} / {dec['false_positives']} / " \
+           f"{dec['false_negatives']} |" in body
+    for kind in ("trajectory", "decisions"):
+        link = f"results/synthetic-full/synthetic_walking_{kind}.png"
+        assert f"[{kind}]({link})" in body
+        assert (page.parent / link).read_bytes()[:8] == PNG_MAGIC
+    assert str(out / "report.md") in body
 
 
 def test_report_numbers_equal_each_runs_metrics_json(bench):
@@ -121,7 +165,7 @@ def test_timeline_ground_truth_equals_the_rendered_labels(bench):
     assert dec["true_positives"] + dec["false_negatives"] == sum(len(v) for v in truth.moving.values())
 
 
-def test_absent_real_sequences_are_skipped_with_a_line_each(tmp_path, capsys):
+def test_absent_real_sequences_are_skipped_with_a_line_each(tmp_path, capsys, monkeypatch):
     root = tmp_path / "data"
     (root / "tum" / "rgbd_dataset_freiburg3_walking_xyz").mkdir(parents=True)  # present, sorted by dataset
     sel = select("all", str(root))
@@ -132,13 +176,18 @@ def test_absent_real_sequences_are_skipped_with_a_line_each(tmp_path, capsys):
     assert "bonn" in skipped["bonn/balloon2"].split("download:")[1]
 
     out = tmp_path / "b"
+    monkeypatch.chdir(tmp_path)      # where the default results page would go
     assert main(["bench", "--suite", "bonn", "--data-root", str(root), "--out", str(out)]) == 0
     err = capsys.readouterr().err
     for name in SUITES["bonn"]:
         assert f"skipping {name}: folder rgbd_bonn_" in err
     r = json.loads((out / "report.json").read_text())
     assert r["sequences"] == [] and [s["sequence"] for s in r["skipped"]] == list(SUITES["bonn"])
+    assert r["calibration_ms"] is None       # nothing ran, nothing timed
     assert "## Skipped" in (out / "report.md").read_text()
+    # the suite as defined, but nothing ran: the default page keeps the suite's last results
+    assert "results page docs/results.md left as it is: no sequence ran" in err
+    assert not (tmp_path / "docs").exists()
 
 
 def test_a_failing_run_is_reported_with_its_message_and_exit_1(tmp_path):
@@ -147,7 +196,7 @@ def test_a_failing_run_is_reported_with_its_message_and_exit_1(tmp_path):
     (root / "rgbd_dataset_freiburg3_walking_xyz").mkdir(parents=True)
     out = tmp_path / "b"
     rc = main(["bench", "--sequence", "tum/walk_xyz", "--data-root", str(root), "--frames", "3", *FAST_ARGS,
-               "--no-plots", "--runs-dir", str(tmp_path / "elsewhere"), "--out", str(out)])
+               "--no-plots", "--no-results-page", "--runs-dir", str(tmp_path / "elsewhere"), "--out", str(out)])
     assert rc == 1
     r = json.loads((out / "report.json").read_text())
     [seq] = r["sequences"]

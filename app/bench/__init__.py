@@ -12,5 +12,7 @@ Modules, one job each:
 - ``truth.py`` — a finished run's ground truth (trajectory, moving ids per frame);
 - ``plots.py`` — trajectory top views and per-object decision timelines (PNG);
 - ``report.py`` — report.json / report.md of a bench;
+- ``results_page.py`` — the bench's section of the results page (docs/results.md),
+  one section per suite, replaced by that suite's next run;
 - ``grid.py`` — sweep grids (``--grid key=v1,v2``) and sweep.json / sweep.md.
 """

@@ -9,7 +9,7 @@ import os
 import platform
 import subprocess
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 __all__ = ["cpu_model", "machine_info", "git_info", "kernel_speed_ms"]
 
@@ -121,10 +121,14 @@ def _memory_gb() -> float | None:
     return None
 
 
-def git_info(repo: str | Path = REPO_ROOT) -> dict[str, Any]:
+def git_info(repo: str | Path = REPO_ROOT, *, outputs: Sequence[str | Path] = ()) -> dict[str, Any]:
     """{"commit", "dirty", "changed"}: HEAD and the tracked files that differ from it
     (untracked files such as outputs do not make a checkout dirty). commit None outside a
-    git checkout or without git."""
+    git checkout or without git.
+
+    ``outputs``: files or folders the caller itself writes (a bench's report folder, the
+    results page and its plots). A change there says nothing about the code that ran, so
+    it does not make the checkout dirty; such files are listed under "outputs_changed"."""
 
     def git(*args: str) -> str:
         return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, check=True,
@@ -136,5 +140,24 @@ def git_info(repo: str | Path = REPO_ROOT) -> dict[str, Any]:
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None, "changed": [],
                 "note": f"{repo} is not a git checkout (or git is absent)"}
-    changed = [ln[3:] for ln in status if ln.strip()]
-    return {"commit": commit, "dirty": bool(changed), "changed": changed[:50]}
+    changed = [ln[3:].split(" -> ")[-1] for ln in status if ln.strip()]
+    mine = _within(changed, repo, outputs)
+    info: dict[str, Any] = {"commit": commit, "dirty": len(changed) > len(mine),
+                            "changed": [c for c in changed if c not in mine][:50]}
+    if mine:
+        info["outputs_changed"] = mine[:50]
+    return info
+
+
+def _within(changed: Sequence[str], repo: str | Path, outputs: Sequence[str | Path]) -> list[str]:
+    """The entries of ``changed`` (paths relative to ``repo``) at or under one of ``outputs``."""
+    root = Path(repo).resolve()
+    inside = []
+    for o in outputs:
+        try:
+            rel = Path(o).expanduser().resolve().relative_to(root).as_posix()
+        except ValueError:   # outside the checkout: nothing tracked there
+            continue
+        if rel != ".":       # the whole checkout is no output folder
+            inside.append(rel)
+    return [c for c in changed if any(c == o or c.startswith(o + "/") for o in inside)]

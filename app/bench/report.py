@@ -5,7 +5,10 @@ and `gassidy run` with the printed command line agree by construction. report.js
 them without the per-frame lists (those stay in each run's metrics.json, linked by path).
 
 report.json, top level: ``schema``, ``created``, ``command``, ``suite``, ``settings``
-(frames, overrides), ``machine``, ``git``, ``skipped`` [{sequence, reason}],
+(frames, overrides, departures: the arguments by which the run differs from the suite's
+own), ``machine``, ``git``, ``calibration_ms`` ([before, after] the runs, the kernel
+speed of :func:`app.bench.machine.kernel_speed_ms`; None when nothing ran), ``skipped``
+[{sequence, reason}],
 ``sequences`` [{sequence, kind, reference, plots, runs: {gassidy, baseline}}] where each
 run is {command, out_dir, ok, error, returncode, wall_s, frames, trajectory, images,
 decisions, motion_labels, speed, flags, config}, and ``total_wall_s``. ``motion_labels``: the
@@ -18,12 +21,13 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
-from app.bench.runs import RunResult
-from gassidy_core.slam.outputs import CONFIG_FILE
+if TYPE_CHECKING:  # pragma: no cover - the bench command imports this module to build its --help: no torch
+    from app.bench.runs import RunResult
 
-__all__ = ["SCHEMA", "MODES", "run_record", "build_report", "write_report", "render_markdown"]
+__all__ = ["SCHEMA", "MODES", "run_record", "build_report", "write_report", "render_markdown", "fmt_number",
+           "git_text", "machine_text", "software_text", "calibration_text"]
 
 SCHEMA = "gassidy-bench/1"
 MODES = ("gassidy", "baseline")
@@ -45,6 +49,8 @@ def _rel(path: str | Path, base: Path) -> str:
 def run_record(result: RunResult, base: Path) -> dict[str, Any]:
     """One run as report.json holds it (paths relative to the report's folder)."""
     import yaml
+
+    from gassidy_core.slam.outputs import CONFIG_FILE
 
     m = result.metrics or {}
     cfg_file = Path(result.spec.out_dir) / CONFIG_FILE
@@ -73,8 +79,11 @@ def run_record(result: RunResult, base: Path) -> dict[str, Any]:
 
 def build_report(*, command: str, suite: str, settings: Mapping[str, Any], machine: Mapping[str, Any],
                  git: Mapping[str, Any], skipped: Sequence[tuple[str, str]], sequences: Sequence[Mapping[str, Any]],
-                 created: str, total_wall_s: float) -> dict[str, Any]:
-    """``sequences``: [{sequence, kind, reference, plots, runs: {mode: run_record}}]."""
+                 created: str, total_wall_s: float,
+                 calibration_ms: Sequence[float | None] | None = None) -> dict[str, Any]:
+    """``sequences``: [{sequence, kind, reference, plots, runs: {mode: run_record}}];
+    ``calibration_ms``: :func:`app.bench.machine.kernel_speed_ms` before and after the runs
+    (None: not measured, e.g. nothing ran)."""
     return {
         "schema": SCHEMA,
         "created": created,
@@ -83,6 +92,7 @@ def build_report(*, command: str, suite: str, settings: Mapping[str, Any], machi
         "settings": dict(settings),
         "machine": dict(machine),
         "git": dict(git),
+        "calibration_ms": None if calibration_ms is None else list(calibration_ms),
         "skipped": [{"sequence": s, "reason": r} for s, r in skipped],
         "sequences": list(sequences),
         "total_wall_s": total_wall_s,
@@ -236,22 +246,58 @@ def _speed_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
     return _table(["sequence", "mode", "fps", "loop s", *(f"{k} ms" for k in stages)], rows, right_from=2)
 
 
+def git_text(g: Mapping[str, Any]) -> str:
+    """The commit and whether the checkout was clean: "`<sha>` (clean tree)", "`<sha>` (dirty
+    tree: uncommitted changes to a, b)", or "unknown" with git_info's note."""
+    commit = g.get("commit")
+    if not commit:
+        return "unknown" + (f" ({g['note']})" if g.get("note") else "")
+    changed = list(g.get("changed") or [])
+    if g.get("dirty"):
+        files = ", ".join(changed[:8]) + (" …" if len(changed) > 8 else "")
+        return f"`{commit}` (dirty tree: uncommitted changes to {files})"
+    return f"`{commit}`" + (" (clean tree)" if g.get("dirty") is False else "")
+
+
+def machine_text(m: Mapping[str, Any]) -> str:
+    """CPU (vector extensions), cores, memory and OS on one line."""
+    return (f"{m.get('cpu')} ({', '.join(m.get('cpu_flags') or []) or 'no AVX2'}), "
+            f"{m.get('usable_cores')} usable of {m.get('logical_cores')} logical cores, {m.get('memory_gb')} GB; "
+            f"{m.get('os')}")
+
+
+def software_text(m: Mapping[str, Any]) -> str:
+    """torch, its threads, CUDA, Python and the renderer backend."""
+    return (f"torch {m.get('torch')} ({m.get('torch_threads')} threads; CUDA: {m.get('cuda') or 'none'}), "
+            f"Python {m.get('python')}, renderer backend: `{m.get('render_backend')}`")
+
+
+def calibration_text(cal: Any) -> str:
+    """report.json's ``calibration_ms`` [before, after] as a sentence."""
+    if not isinstance(cal, Sequence) or isinstance(cal, str) or not cal:
+        return "not measured (no run)"
+    before, after = (list(cal) + [None, None])[:2]
+    if before is None and after is None:
+        return "none (the C++ kernel is not built on this machine)"
+    return (f"{fmt_number(before, 1)} ms before the runs, {fmt_number(after, 1)} ms after (median ms of one "
+            "tracking-style kernel iteration on a fixed 13k-Gaussian scene at 160x120 on 2 threads, "
+            "`app.bench.machine.kernel_speed_ms`; lower is faster: fps compare only between runs of similar "
+            "calibration)")
+
+
 def _machine_lines(r: Mapping[str, Any]) -> list[str]:
     m, g = r["machine"], r["git"]
     threads = r["settings"].get("threads_per_run")
-    commit = g.get("commit") or "unknown"
-    dirty = " (dirty: uncommitted changes to " + ", ".join(g.get("changed", [])[:8]) + \
-        (" …" if len(g.get("changed", [])) > 8 else "") + ")" if g.get("dirty") else ""
-    return [
-        f"- machine: {m.get('cpu')} ({', '.join(m.get('cpu_flags') or []) or 'no AVX2'}), "
-        f"{m.get('usable_cores')} usable of {m.get('logical_cores')} logical cores, {m.get('memory_gb')} GB; "
-        f"{m.get('os')}",
-        f"- torch {m.get('torch')} ({m.get('torch_threads')} threads; CUDA: {m.get('cuda') or 'none'}), "
-        f"Python {m.get('python')}, renderer backend: `{m.get('render_backend')}`; threads per run: "
-        f"{threads or 'torch default'}; runs in parallel: {r['settings'].get('jobs', 1)}",
-        f"- git commit: `{commit}`{dirty}",
-        f"- created {r['created']}; total wall time {r['total_wall_s']:.0f} s",
+    lines = [
+        f"- machine: {machine_text(m)}",
+        f"- {software_text(m)}; threads per run: {threads or 'torch default'}; runs in parallel: "
+        f"{r['settings'].get('jobs', 1)}",
+        f"- git commit: {git_text(g)}",
     ]
+    if "calibration_ms" in r:
+        lines.append(f"- kernel calibration: {calibration_text(r['calibration_ms'])}")
+    lines.append(f"- created {r['created']}; total wall time {r['total_wall_s']:.0f} s")
+    return lines
 
 
 def _frames_text(st: Mapping[str, Any]) -> str:

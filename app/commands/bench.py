@@ -8,8 +8,10 @@ Each sequence runs twice (`gassidy run`, then `gassidy run --baseline`) as separ
 processes, one after the other by default so that fps is measured on an otherwise idle
 machine. Writes OUT/report.md and OUT/report.json (app/bench/report.py), OUT/plots/*.png
 and RUNS/<seq>/<mode>/ (each run's own output folder; RUNS = --runs-dir, default
-OUT/runs), plus RUNS/<seq>/groundtruth.txt. Exit codes: 0 every run finished, 1 some run failed (the report says
-which and why), 2 bad arguments.
+OUT/runs), plus RUNS/<seq>/groundtruth.txt, and the run's section of the results page
+(docs/results.md, app/bench/results_page.py; see --results-page for when). Exit codes:
+0 every run finished, 1 some run failed (the report says which and why) or the results
+page could not be written, 2 bad arguments.
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from app.bench.results_page import DEFAULT_PAGE
 from app.bench.suites import QUICK, SUITE_NAMES, settings_for
 
 
@@ -63,6 +66,16 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="where the runs' own output folders go (default: OUT/runs); e.g. keep them out of a "
                         "committed report folder")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    page = p.add_mutually_exclusive_group()
+    page.add_argument("--results-page", default=None, metavar="PATH",
+                      help=f"replace this suite's section of the results page PATH (other suites' sections are "
+                           f"kept; plots are copied to PATH's folder/<page name>/<section>/). Without it the "
+                           f"default page {DEFAULT_PAGE} (relative to the working directory) is written only "
+                           f"when the run is the suite as defined (no --sequence, --frames, --config or --set) "
+                           f"and some sequence ran, so a trial run never replaces a suite's results; with "
+                           f"PATH the page is always written and its section lists by which arguments the run "
+                           f"departs from the suite's own")
+    page.add_argument("--no-results-page", action="store_true", help="write no results page")
     p.set_defaults(func=run)
     return p
 
@@ -92,6 +105,10 @@ def _command_line(args: argparse.Namespace) -> str:
         parts += ["--runs-dir", args.runs_dir]
     if args.no_plots:
         parts.append("--no-plots")
+    if args.results_page:
+        parts += ["--results-page", args.results_page]
+    if args.no_results_page:
+        parts.append("--no-results-page")
     return "gassidy " + shlex.join(parts + ["--out", args.out])
 
 
@@ -123,8 +140,10 @@ def run(args: argparse.Namespace) -> int:
     from app.bench.machine import git_info, machine_info
     from app.bench.reference import reference_for
     from app.bench.report import build_report, run_record, write_report
+    from app.bench.results_page import departures, section_id, write_results_page
     from app.bench.runs import RunSpec, default_threads, run_local
     from app.bench.suites import frames_for, select, slug
+    from gassidy_core.errors import GassidyError
     from gassidy_core.slam.pipeline import dataset_kind
 
     _check_args(args)
@@ -151,10 +170,14 @@ def run(args: argparse.Namespace) -> int:
                 frames=frames, config=args.config, data_root=data_root,
                 seg_model=args.seg_model if not name.startswith("synthetic") else None,
                 threads=threads, tag=mode))
+    calibration = None
     if specs:
         _log(f"gassidy bench: {len(specs)} runs ({len(sel.present)} sequences x Gassidy + baseline), "
              f"{args.jobs} at a time; outputs in {runs_dir}")
+        calibration = [_calibrate()]
     results = run_local(specs, jobs=args.jobs, progress=_progress)
+    if calibration is not None:
+        calibration.append(_calibrate())
 
     sequences = []
     for name in sel.present:
@@ -168,19 +191,60 @@ def run(args: argparse.Namespace) -> int:
         sequences.append(entry)
 
     machine = machine_info(_cfg_backend(args))
+    departed = departures(sequences=args.sequences, frames=args.frames, config=args.config,
+                          overrides=args.overrides)
+    page, why_not = _results_page(args, departed, sequences)
+    # the bench's own outputs (a committed report folder, the results page) do not make the checkout dirty
+    outputs = [out, *([page, page.parent / page.stem] if page is not None else [])]
     report = build_report(
         command=_command_line(args), suite=args.suite,
         settings={"name": settings.name, "frames": args.frames if args.frames is not None else settings.frames,
                   "frames_by_sequence": {s["sequence"]: frames_for_name[s["sequence"]] for s in sequences},
                   "overrides": [*settings.overrides, *args.overrides], "config": args.config,
-                  "jobs": args.jobs, "threads_per_run": threads},
-        machine=machine, git=git_info(), skipped=sel.skipped, sequences=sequences, created=created,
-        total_wall_s=time.perf_counter() - t_start)
+                  "jobs": args.jobs, "threads_per_run": threads, "departures": departed},
+        machine=machine, git=git_info(outputs=outputs), skipped=sel.skipped, sequences=sequences, created=created,
+        total_wall_s=time.perf_counter() - t_start, calibration_ms=calibration)
     md, js = write_report(report, out)
     failed = [r for r in results if not r.ok]
+    page_failed = False
+    if page is not None:
+        try:
+            written = write_results_page(report, out, page)
+            _log(f"gassidy bench: results page {written} (its section {section_id(report)} rewritten)")
+        except (GassidyError, OSError) as exc:
+            _log(f"gassidy bench: results page {page} not written: {exc}")
+            page_failed = True
+    elif why_not:
+        _log(f"gassidy bench: {why_not}")
     print(f"bench: {len(sel.present)} sequences, {len(results) - len(failed)} of {len(results)} runs finished, "
           f"{len(sel.skipped)} sequences skipped; report: {md} and {js}")
-    return 1 if failed else 0
+    return 1 if failed or page_failed else 0
+
+
+def _results_page(args: argparse.Namespace, departed: list[str], sequences: list) -> tuple[Path | None, str | None]:
+    """The results page to write (None: none) and, when the default one is left alone, why."""
+    if args.no_results_page:
+        return None, None
+    if args.results_page:
+        return Path(args.results_page).expanduser(), None
+    if departed:
+        return None, (f"results page {DEFAULT_PAGE} left as it is: this run departs from the suite's own "
+                      f"({', '.join(departed)}); --results-page PATH writes one anyway")
+    if not sequences:
+        return None, f"results page {DEFAULT_PAGE} left as it is: no sequence ran"
+    return Path(DEFAULT_PAGE), None
+
+
+def _calibrate() -> float | None:
+    """The machine's kernel speed now (ms; None where it cannot be timed: the report then
+    says so, the bench goes on)."""
+    from app.bench.machine import kernel_speed_ms
+
+    try:
+        return kernel_speed_ms()
+    except Exception as exc:  # noqa: BLE001 - a calibration is context, never a reason to stop
+        _log(f"gassidy bench: no kernel calibration ({type(exc).__name__}: {exc})")
+        return None
 
 
 def _cfg_backend(args: argparse.Namespace) -> str:
