@@ -19,6 +19,7 @@ import logging
 import math
 import time
 from collections import deque
+from dataclasses import dataclass, field
 from typing import Iterable
 
 import numpy as np
@@ -32,7 +33,8 @@ from gassidy_core.geometry import gaussian_covariances, nearest_rigid, se3_inver
 from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.render.culling import ViewSubset
 from gassidy_core.segmentation.base import Instance
-from gassidy_core.slam.dynamics import GmmDecision, LifecycleTable, classify, combine_evidence, depth_conflicts
+from gassidy_core.slam.dynamics import (GmmDecision, LifecycleTable, LossFlows, classify, combine_evidence,
+                                       depth_conflicts)
 from gassidy_core.slam.evidence import EvidenceFilter, frame_evidence
 from gassidy_core.slam.free_space import free_space_conflicts
 from gassidy_core.slam.events import (
@@ -49,7 +51,7 @@ from gassidy_core.slam.odometry import Reference, align_frame
 from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
 from gassidy_core.slam.map_worker import MappingResult, MapWorker
 from gassidy_core.slam.threads import ThreadBudget, set_thread_team, thread_team, usable_cores
-from gassidy_core.slam.tracking import PhaseResult, Tracker, make_tracking_frame, resize_ids, tracking_pyramid
+from gassidy_core.slam.tracking import PhaseResult, Tracker, TrackingFrame, make_tracking_frame, resize_ids, tracking_pyramid
 
 log = logging.getLogger("gassidy.slam")
 
@@ -134,6 +136,41 @@ def frame_thumbnails(rgb: np.ndarray, rendered: RenderOutput | None, id_image: n
         scaled = np.where(valid, 255.0 - np.clip(depth / max(top, 1e-6), 0, 1) * 230.0, 0.0)  # near = bright
         images.depth = _resize(scaled.astype(np.uint8), width, cv2.INTER_AREA)
     return images
+
+
+@dataclass
+class _FrameWork:
+    """What one frame's steps (:meth:`SlamSystem.process`) hand each other."""
+
+    frame: Frame
+    id_image: np.ndarray            # int32 [H, W] instance ids, 0 = background
+    present: list[int]              # the ids with a non-empty mask in this frame
+    depth: np.ndarray               # float32 [H, W] metres, 0 = invalid
+    has_depth: bool
+    lam: float                      # the adaptive lambda (colour against depth)
+    flags: list[str]
+    timing: dict[str, float]        # ms per stage
+    observed: TrackingFrame | None = None     # for the next frame's frame-to-frame alignment (gauss_newton)
+    first: bool = False             # the frame seeded the map
+    T: torch.Tensor | None = None   # [4, 4] world-to-camera pose
+    tf: TrackingFrame | None = None           # the fine phase's level
+    fine_level: TrackingFrame | None = None   # the finest level as observed (free-space history)
+    last_render: RenderOutput | None = None
+    decision: GmmDecision | None = None
+    flows: LossFlows | None = None
+    conflicts: dict[int, float] = field(default_factory=dict)   # share of pixels off the map's depth
+    free: dict[int, float] = field(default_factory=dict)        # free-space shares (evidence filter only)
+    dynamic_by: dict[int, str] = field(default_factory=dict)    # why each object is dynamic now
+    excluded: set[int] = field(default_factory=set)             # out of tracking and mapping from now on
+    moved_on: set[int] = field(default_factory=set)             # excluded and moved on from their probation copy
+    iters: tuple[int, int] = (0, 0)  # coarse, fine iterations
+    seed_keyframe: Keyframe | None = None
+    seed_stats: MappingStats | None = None
+
+    @property
+    def lost(self) -> bool:
+        """Tracking was rejected: the pose is the last tracked frame's, a guess."""
+        return "tracking_rejected" in self.flags
 
 
 class SlamSystem:
@@ -466,243 +503,278 @@ class SlamSystem:
 
     def process(self, frame: Frame, instances: list[Instance] | None, *, flags: Iterable[str] = (),
                 timing_ms: dict[str, float] | None = None, params_changed: Iterable[str] = ()) -> FrameProcessed:
-        cfg = self.cfg
+        """One frame through the steps: prepare, seed the first map or track (with the
+        decisions), record the pose, keyframe and map, prune what moved on, publish."""
         t_start = time.perf_counter()
         timing = dict(timing_ms or {})
-        flags = list(flags)
         self._take_map(timing)
         threads = self._tracker_team()
         set_thread_team(threads)
-        dynamic = cfg.slam.dynamic
-        instances = [i for i in (instances or []) if i.mask.any()] if dynamic else []
+        w = self._prepare(frame, instances, list(flags), timing)
+        if len(self.gaussians):
+            self._track(w)
+        elif w.has_depth:
+            self._seed_map(w)
+        else:   # nothing to track against yet: the pose stays (identity at the start)
+            w.T = self._last_pose_w2c()
+        pose_c2w = self._record_pose(w)
+        kdec = self._keyframe(w, pose_c2w, threads)
+        self._prune_moved_on(w, kdec)
+        return self._publish(w, pose_c2w, kdec, threads, params_changed, t_start)
+
+    # ------------------------------------------------------------------ the frame's steps
+
+    def _last_pose_w2c(self) -> torch.Tensor:
+        """The last frame's world-to-camera pose; identity before the first."""
+        return se3_inverse(torch.as_tensor(self.poses_c2w[-1])) if self.poses_c2w else torch.eye(4, dtype=torch.float64)
+
+    def _prepare(self, frame: Frame, instances: list[Instance] | None, flags: list[str],
+                 timing: dict[str, float]) -> _FrameWork:
+        """The frame's id image, depth (invalid = 0) and lambda; its tensors for a keyframe."""
+        cfg = self.cfg
+        instances = [i for i in (instances or []) if i.mask.any()] if cfg.slam.dynamic else []
         for inst in instances:
             self.class_names[inst.id] = inst.class_name
-        h, w = frame.depth_m.shape
-        id_image = id_image_from_instances(instances, (h, w))
-        present = sorted({i.id for i in instances})
-
+        id_image = id_image_from_instances(instances, frame.depth_m.shape)
         depth = np.nan_to_num(frame.depth_m.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-        if not (depth > 0).any():
+        has_depth = bool((depth > 0).any())
+        if not has_depth:
             lam = 1.0
             flags.append("no_valid_depth")
             log.warning("frame %d (%s): no valid depth; tracking on colour only", frame.index, frame.stem)
         else:
             lam = adaptive_lambda(depth, cfg.loss.lambda_lo, cfg.loss.lambda_up)
-
-        rgb_t = torch.as_tensor(frame.rgb, dtype=torch.float32) / 255.0
-        depth_t = torch.as_tensor(depth)
-        ids_t = torch.as_tensor(id_image)
-        decision: GmmDecision | None = None
-        flows = None
-        conflicts: dict[int, float] = {}
-        free: dict[int, float] = {}      # free-space shares (evidence filter only)
-        dynamic_by: dict[int, str] = {}
-        excluded: set[int] = set()
-        moved_on: set[int] = set()
-        iters = (0, 0)
         # This frame at tracking resolution, for the next frame's frame-to-frame alignment.
         observed = make_tracking_frame(frame.rgb, depth, id_image, [], self.intrinsics, lam,
                                        cfg.tracking.resolution_scale) if cfg.tracking.fine_solver == "gauss_newton" \
             else None
-        # The map is seeded from the first frame with valid depth; until then there is
-        # nothing to track against and the pose stays where it is (identity at the start).
-        no_map = not len(self.gaussians)
-        first = no_map and bool((depth > 0).any())
-        last_render = None
-        tf = None
-        if no_map:
-            T = se3_inverse(torch.as_tensor(self.poses_c2w[-1])) if self.poses_c2w else torch.eye(4, dtype=torch.float64)
-        if first:
-            if self.poses_c2w:
-                log.warning("frame %d (%s): the first frame with valid depth; the map starts here",
-                            frame.index, frame.stem)
-                self.selector.reset()  # the seeding frame is the first keyframe
-            if dynamic and self.accumulates_evidence:
-                # Every object is new: undecided, so not background of the first map (its own
-                # probation copy is seeded instead), until its frames show it static.
-                excluded = self.evidence.update(frame.index, present, {})
-            kf = Keyframe(0, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam, set(excluded))
-            t0 = time.perf_counter()
-            with thread_team(self._mapper_team()):
-                self.gaussians, stats = self.map_worker.initialize(kf, cfg.mapping, cfg.loss)
-            timing["mapping"] = (time.perf_counter() - t0) * 1e3
-            last_render = self.render_view(se3_inverse(T).numpy())
-            if self._wants_free_space:
-                tf = make_tracking_frame(frame.rgb, depth, id_image, [], self.intrinsics, lam,
-                                         cfg.tracking.resolution_scale)
-        elif not no_map:
-            # With objects to judge, the coarse phase starts from the previous pose, as the
-            # paper's: its loss flows are the evidence, and from a constant-velocity guess the
-            # background is already near its minimum, its flow flat, and an object's noise
-            # looks dynamic after normalisation (measured: a stopped synthetic box re-excluded
-            # in 5 of 14 frames); the guess is then offered to the fine phase. With none, the
-            # coarse phase starts from the guess (fr1/rpy: 2.46 against 5.11 cm at 72 frames).
-            T_guess = self._initial_pose()
-            T_init = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64)) if present else T_guess
-            scale = cfg.tracking.resolution_scale
-            expo_init = self.exposure
-            excluded_before = self._excluded_now()
-            ids_coarse = self._mask_unusable(id_image, excluded_before, T_init)
-            # The coarse phase runs on the pyramid's coarsest level, the fine phase on its finest
-            # (tracking.pyramid_levels; 1 = both at resolution_scale). Running the fine phase
-            # through the levels as well was measured slower on crowd (62 iterations in all
-            # against 33 at the finest alone) and is not done.
-            pyramid = tracking_pyramid(frame.rgb, depth, ids_coarse, present, self.intrinsics, lam, scale,
-                                       cfg.tracking.pyramid_levels)
-            tf = pyramid[-1]
-            coarse, flows = self.tracker.coarse(self.gaussians, T_init, tf, expo_init)
-            timing["coarse"] = coarse.time_ms
-            t0 = time.perf_counter()
-            d = cfg.dynamics
-            if dynamic and present and flows is not None:
-                decision = classify(flows, d.theta, d.aic_rule, d.gmm_max_components, d.seed)
-            flows_dynamic = set(decision.dynamic_now) if decision is not None else set()
-            if dynamic and present and coarse.last_render is not None:
-                # Logged in both readings; part of the decision only with evidence = flows_and_depth.
-                conflicts = self._depth_conflicts(coarse.last_render, tf, present)
-            if self.accumulates_evidence:
-                free = self._free_space_shares(id_image, pyramid[0], coarse.T_w2c, present)
-                votes = self._frame_votes(present, decision, conflicts, free)
-                dynamic_by = {oid: by for oid, (by, total) in self._vote_reasons(votes).items() if total > 0}
-                excluded = self.evidence.update(frame.index, present, votes) if dynamic else set()
-                # Moved on: voted dynamic now and more likely moving than not.
-                dyn_now = {oid for oid in dynamic_by if self.evidence.state(oid).state == "dynamic"}
-            else:
-                for oid in present:
-                    self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
-                dynamic_by = combine_evidence(flows_dynamic, conflicts, d.evidence, d.depth_conflict,
-                                              self._flows_streak, self._flows_frames_needed(present, excluded_before))
-                dyn_now = set(dynamic_by)
-                excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
-            for oid in excluded - excluded_before:
-                self._excluded_at_keyframe[oid] = self.n_keyframes
-            # Only probation copies (re-seeded at a keyframe after the exclusion): the
-            # Gaussians an object had before it was excluded go on the next keyframe, as
-            # pruning them at once left a hole where a person stood in the first map.
-            moved_on = {oid for oid in dyn_now & excluded
-                        if self.n_keyframes_mapped > self._excluded_at_keyframe.get(oid, 0)}
-            timing["gmm"] = (time.perf_counter() - t0) * 1e3
-            # The fine phase's level; remade when newly excluded objects may leave ghosts too.
-            tf = pyramid[0] if excluded == excluded_before else make_tracking_frame(
-                frame.rgb, depth, self._mask_unusable(id_image, excluded, coarse.T_w2c), present, self.intrinsics,
-                lam, scale)
-            T_fine = coarse.T_w2c
-            if cfg.tracking.constant_velocity and not torch.equal(T_guess, T_init) and \
-                    self.tracker.background_loss(self.gaussians, T_guess, tf, coarse.exposure) < \
-                    self.tracker.background_loss(self.gaussians, coarse.T_w2c, tf, coarse.exposure):
-                T_fine = T_guess
-            if cfg.tracking.fine_solver == "gauss_newton":
-                fine = self._fine_gauss_newton(tf, T_fine, coarse.exposure, set(present) - excluded)
-                if not fine.converged:
-                    flags.append("gauss_newton_rejected")
-            else:
-                fine = self.tracker.fine(self.gaussians, T_fine, tf, set(present) - excluded, coarse.exposure, coarse)
-            timing["fine"] = fine.time_ms
-            T = fine.T_w2c
-            T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))
-            if not self._plausible_step(T, T_prev, tf, fine.exposure):
-                # More motion than a hand-held camera makes between frames, or a pose the map
-                # explains worse than the last one. The fine phase also fits the objects let
-                # in, so its optimum can sit off the background's: then the coarse phase's
-                # pose (the background's alone) stands in. If that fails too, the frame is
-                # lost; keeping it would poison the velocity guess and the map (measured:
-                # fr1/rpy frame 43 ran away to metres), so the previous pose stays.
-                if not torch.equal(coarse.T_w2c, T) and self._plausible_step(coarse.T_w2c, T_prev, tf,
-                                                                             coarse.exposure):
-                    T, exposure = coarse.T_w2c, coarse.exposure
-                    flags.append("fine_rejected")
-                else:
-                    T, exposure = T_prev, self.exposure
-                    flags.append("tracking_rejected")
-                    log.warning("frame %d (%s): tracking result rejected (implausible motion); kept the previous "
-                                "pose", frame.index, frame.stem)
-            else:
-                exposure = fine.exposure
-            if "tracking_rejected" in flags:
-                self._frames_lost += 1
-            elif self._frames_lost:
-                flags.append("recovered")
-                log.info("frame %d (%s): tracked again after %d lost frame(s)", frame.index, frame.stem,
-                         self._frames_lost)
-                self._frames_lost = 0
-            if cfg.tracking.exposure:
-                self.exposure = exposure
-            iters = (coarse.iterations, fine.iterations)
-            if coarse.nonfinite or fine.nonfinite:
-                flags.append("nonfinite_loss")
-                log.warning("frame %d (%s): non-finite loss, pose update rejected", frame.index, frame.stem)
-            if cfg.tracking.fine_solver == "adam" and cfg.tracking.fine_max_iters and not fine.converged \
-                    and not fine.nonfinite:
-                flags.append("tracking_not_converged")
-            last_render = fine.last_render or coarse.last_render
+        return _FrameWork(frame=frame, id_image=id_image, present=sorted({i.id for i in instances}), depth=depth,
+                          has_depth=has_depth, lam=lam, flags=flags, timing=timing, observed=observed)
 
-        T = nearest_rigid(T.to(torch.float64))
-        pose_c2w = se3_inverse(T).numpy()
+    def _keyframe_of(self, w: _FrameWork, index: int, exposure: tuple[float, float] | None = None) -> Keyframe:
+        rgb = torch.as_tensor(w.frame.rgb, dtype=torch.float32) / 255.0
+        args = (index, w.frame.index, rgb, torch.as_tensor(w.depth), torch.as_tensor(w.id_image),
+                w.T.to(torch.float32), w.lam, set(w.excluded))
+        return Keyframe(*args) if exposure is None else Keyframe(*args, exposure)
+
+    def _seed_map(self, w: _FrameWork) -> None:
+        """The first frame with valid depth seeds the map and is the first keyframe."""
+        cfg, frame = self.cfg, w.frame
+        w.first = True
+        w.T = self._last_pose_w2c()
+        if self.poses_c2w:
+            log.warning("frame %d (%s): the first frame with valid depth; the map starts here", frame.index, frame.stem)
+            self.selector.reset()  # the seeding frame is the first keyframe
+        if cfg.slam.dynamic and self.accumulates_evidence:
+            # Every object is new: undecided, so not background of the first map (its own
+            # probation copy is seeded instead), until its frames show it static.
+            w.excluded = self.evidence.update(frame.index, w.present, {})
+        w.seed_keyframe = self._keyframe_of(w, 0)
+        t0 = time.perf_counter()
+        with thread_team(self._mapper_team()):
+            self.gaussians, w.seed_stats = self.map_worker.initialize(w.seed_keyframe, cfg.mapping, cfg.loss)
+        w.timing["mapping"] = (time.perf_counter() - t0) * 1e3
+        w.last_render = self.render_view(se3_inverse(w.T).numpy())
+        if self._wants_free_space:
+            w.tf = w.fine_level = make_tracking_frame(frame.rgb, w.depth, w.id_image, [], self.intrinsics, w.lam,
+                                                      cfg.tracking.resolution_scale)
+
+    def _track(self, w: _FrameWork) -> None:
+        """Coarse phase (its loss flows are the evidence), the objects' decisions, fine phase,
+        and the checks that the pose is believable."""
+        cfg, frame = self.cfg, w.frame
+        # With objects to judge, the coarse phase starts from the previous pose, as the
+        # paper's: its loss flows are the evidence, and from a constant-velocity guess the
+        # background is already near its minimum, its flow flat, and an object's noise
+        # looks dynamic after normalisation (measured: a stopped synthetic box re-excluded
+        # in 5 of 14 frames); the guess is then offered to the fine phase. With none, the
+        # coarse phase starts from the guess (fr1/rpy: 2.46 against 5.11 cm at 72 frames).
+        T_guess = self._initial_pose()
+        T_init = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64)) if w.present else T_guess
+        excluded_before = self._excluded_now()
+        ids_coarse = self._mask_unusable(w.id_image, excluded_before, T_init)
+        # The coarse phase runs on the pyramid's coarsest level, the fine phase on its finest
+        # (tracking.pyramid_levels; 1 = both at resolution_scale). Running the fine phase
+        # through the levels as well was measured slower on crowd (62 iterations in all
+        # against 33 at the finest alone) and is not done.
+        pyramid = tracking_pyramid(frame.rgb, w.depth, ids_coarse, w.present, self.intrinsics, w.lam,
+                                   cfg.tracking.resolution_scale, cfg.tracking.pyramid_levels)
+        w.fine_level = pyramid[0]
+        coarse, w.flows = self.tracker.coarse(self.gaussians, T_init, pyramid[-1], self.exposure)
+        w.timing["coarse"] = coarse.time_ms
+        t0 = time.perf_counter()
+        self._decide(w, coarse, pyramid, excluded_before)
+        w.timing["gmm"] = (time.perf_counter() - t0) * 1e3
+        # The fine phase's level; remade when newly excluded objects may leave ghosts too.
+        tf = pyramid[0] if w.excluded == excluded_before else make_tracking_frame(
+            frame.rgb, w.depth, self._mask_unusable(w.id_image, w.excluded, coarse.T_w2c), w.present,
+            self.intrinsics, w.lam, cfg.tracking.resolution_scale)
+        w.tf = tf
+        T_fine = coarse.T_w2c
+        if cfg.tracking.constant_velocity and not torch.equal(T_guess, T_init) and \
+                self.tracker.background_loss(self.gaussians, T_guess, tf, coarse.exposure) < \
+                self.tracker.background_loss(self.gaussians, coarse.T_w2c, tf, coarse.exposure):
+            T_fine = T_guess
+        included = set(w.present) - w.excluded
+        if cfg.tracking.fine_solver == "gauss_newton":
+            fine = self._fine_gauss_newton(tf, T_fine, coarse.exposure, included)
+            if not fine.converged:
+                w.flags.append("gauss_newton_rejected")
+        else:
+            fine = self.tracker.fine(self.gaussians, T_fine, tf, included, coarse.exposure, coarse)
+        w.timing["fine"] = fine.time_ms
+        self._accept_pose(w, coarse, fine, tf)
+        w.iters = (coarse.iterations, fine.iterations)
+        if coarse.nonfinite or fine.nonfinite:
+            w.flags.append("nonfinite_loss")
+            log.warning("frame %d (%s): non-finite loss, pose update rejected", frame.index, frame.stem)
+        if cfg.tracking.fine_solver == "adam" and cfg.tracking.fine_max_iters and not fine.converged \
+                and not fine.nonfinite:
+            w.flags.append("tracking_not_converged")
+        w.last_render = fine.last_render or coarse.last_render
+
+    def _decide(self, w: _FrameWork, coarse: PhaseResult, pyramid: list, excluded_before: set[int]) -> None:
+        """Each present object's decision this frame, and the set excluded from now on."""
+        d, frame, present = self.cfg.dynamics, w.frame, w.present
+        dynamic = self.cfg.slam.dynamic
+        if dynamic and present and w.flows is not None:
+            w.decision = classify(w.flows, d.theta, d.aic_rule, d.gmm_max_components, d.seed)
+        flows_dynamic = set(w.decision.dynamic_now) if w.decision is not None else set()
+        if dynamic and present and coarse.last_render is not None:
+            # Logged in both readings; part of the decision only with evidence = flows_and_depth.
+            w.conflicts = self._depth_conflicts(coarse.last_render, pyramid[-1], present)
+        if self.accumulates_evidence:
+            w.free = self._free_space_shares(w.id_image, pyramid[0], coarse.T_w2c, present)
+            votes = self._frame_votes(present, w.decision, w.conflicts, w.free)
+            w.dynamic_by = {oid: by for oid, (by, total) in self._vote_reasons(votes).items() if total > 0}
+            w.excluded = self.evidence.update(frame.index, present, votes) if dynamic else set()
+            # Moved on: voted dynamic now and more likely moving than not.
+            dyn_now = {oid for oid in w.dynamic_by if self.evidence.state(oid).state == "dynamic"}
+        else:
+            for oid in present:
+                self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
+            w.dynamic_by = combine_evidence(flows_dynamic, w.conflicts, d.evidence, d.depth_conflict,
+                                            self._flows_streak, self._flows_frames_needed(present, excluded_before))
+            dyn_now = set(w.dynamic_by)
+            w.excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
+        for oid in w.excluded - excluded_before:
+            self._excluded_at_keyframe[oid] = self.n_keyframes
+        # Only probation copies (re-seeded at a keyframe after the exclusion): the
+        # Gaussians an object had before it was excluded go on the next keyframe, as
+        # pruning them at once left a hole where a person stood in the first map.
+        w.moved_on = {oid for oid in dyn_now & w.excluded
+                      if self.n_keyframes_mapped > self._excluded_at_keyframe.get(oid, 0)}
+
+    def _accept_pose(self, w: _FrameWork, coarse: PhaseResult, fine: PhaseResult, tf) -> None:
+        """The fine pose, or the coarse one, or the last tracked one (the frame is lost)."""
+        frame = w.frame
+        T = fine.T_w2c
+        T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))
+        exposure = fine.exposure
+        if not self._plausible_step(T, T_prev, tf, fine.exposure):
+            # More motion than a hand-held camera makes between frames, or a pose the map
+            # explains worse than the last one. The fine phase also fits the objects let
+            # in, so its optimum can sit off the background's: then the coarse phase's
+            # pose (the background's alone) stands in. If that fails too, the frame is
+            # lost; keeping it would poison the velocity guess and the map (measured:
+            # fr1/rpy frame 43 ran away to metres), so the previous pose stays.
+            if not torch.equal(coarse.T_w2c, T) and self._plausible_step(coarse.T_w2c, T_prev, tf, coarse.exposure):
+                T, exposure = coarse.T_w2c, coarse.exposure
+                w.flags.append("fine_rejected")
+            else:
+                T, exposure = T_prev, self.exposure
+                w.flags.append("tracking_rejected")
+                log.warning("frame %d (%s): tracking result rejected (implausible motion); kept the previous "
+                            "pose", frame.index, frame.stem)
+        if "tracking_rejected" in w.flags:
+            self._frames_lost += 1
+        elif self._frames_lost:
+            w.flags.append("recovered")
+            log.info("frame %d (%s): tracked again after %d lost frame(s)", frame.index, frame.stem,
+                     self._frames_lost)
+            self._frames_lost = 0
+        if self.cfg.tracking.exposure:
+            self.exposure = exposure
+        w.T = T
+
+    def _record_pose(self, w: _FrameWork) -> np.ndarray:
+        """Append the frame's pose (camera-to-world) and what later frames compare with."""
+        w.T = nearest_rigid(w.T.to(torch.float64))
+        pose_c2w = se3_inverse(w.T).numpy()
         self.poses_c2w.append(pose_c2w)
-        lost = "tracking_rejected" in flags   # its pose is the last good one's: a guess
-        if self._wants_free_space and tf is not None and not lost:
-            fine_level = tf if first else pyramid[0]
-            self._depth_history.append((fine_level.depth_m.numpy(), T.numpy()))
-        self._previous = observed if (observed is not None and not (no_map and not first) and not lost) else None
-        self.timestamps.append(frame.timestamp)
+        if self._wants_free_space and w.fine_level is not None and not w.lost:
+            self._depth_history.append((w.fine_level.depth_m.numpy(), w.T.numpy()))
+        tracked = w.first or len(self.gaussians) and not w.lost
+        self._previous = w.observed if (w.observed is not None and tracked) else None
+        self.timestamps.append(w.frame.timestamp)
+        return pose_c2w
 
-        # Keyframe: co-visibility of the map proper this view touched vs the last keyframe's.
-        visible_uids = keyframe_visible_uids(self.gaussians, last_render.visible, excluded) \
-            if last_render is not None and len(self.gaussians) else torch.zeros(0, dtype=torch.int64)
-        valid_depth = depth[depth > 0]
+    def _keyframe(self, w: _FrameWork, pose_c2w: np.ndarray, threads: int) -> KeyframeDecision:
+        """Is the frame a keyframe (co-visibility of the map proper this view touched vs the
+        last keyframe's)? If so, map it: inline, or handed to the mapping thread."""
+        cfg = self.cfg
+        visible_uids = keyframe_visible_uids(self.gaussians, w.last_render.visible, w.excluded) \
+            if w.last_render is not None and len(self.gaussians) else torch.zeros(0, dtype=torch.int64)
+        valid_depth = w.depth[w.depth > 0]
         median_depth = float(np.median(valid_depth)) if valid_depth.size else 1.0
         uncovered = 0.0
-        if last_render is not None and not first and tf is not None:
-            uncovered = uncovered_share(last_render.alpha.detach(), tf.depth_m, id_image, excluded)
-        mapping_busy = self._map_job_frame is not None  # threaded: no new keyframe until its map is in
-        if lost:   # never mapped at a guessed pose
+        if w.last_render is not None and not w.first and w.tf is not None:
+            uncovered = uncovered_share(w.last_render.alpha.detach(), w.tf.depth_m, w.id_image, w.excluded)
+        if w.lost:   # never mapped at a guessed pose
             kdec = KeyframeDecision(False, "tracking_lost", float("nan"), float("nan"), 0.0)
-        elif mapping_busy:
+        elif self._map_job_frame is not None:   # threaded: no new keyframe until its map is in
             kdec = KeyframeDecision(False, "mapping_busy", float("nan"), float("nan"), 0.0)
-        elif first or not no_map:
-            kdec = self.selector.decide(frame.index, visible_uids, pose_c2w, median_depth, uncovered=uncovered)
+        elif w.first or len(self.gaussians):
+            kdec = self.selector.decide(w.frame.index, visible_uids, pose_c2w, median_depth, uncovered=uncovered)
         else:
             kdec = KeyframeDecision(False, "none", float("nan"), float("nan"), 0.0)
-        if kdec.is_keyframe and not first:
+        if kdec.is_keyframe and w.first:
+            self.n_keyframes = 1
+            self._publish_keyframe(w.seed_keyframe, w.seed_stats)
+        elif kdec.is_keyframe:
             t0 = time.perf_counter()
             self.n_keyframes += 1
-            kf = Keyframe(self.n_keyframes - 1, frame.index, rgb_t, depth_t, ids_t, T.to(torch.float32), lam,
-                          set(excluded), self.exposure)
+            kf = self._keyframe_of(w, self.n_keyframes - 1, self.exposure)
             # Inline, mapping runs here on the mapping team.
             with thread_team(self._mapper_team() if not self.map_worker.threaded else threads):
-                result = self.map_worker.submit(kf, set(excluded), cfg.mapping, cfg.loss)
+                result = self.map_worker.submit(kf, set(w.excluded), cfg.mapping, cfg.loss)
             if result is None:   # threaded: mapped while the next frames are tracked
                 self._map_job_frame = self.n_frames
-                timing["mapping_handoff"] = (time.perf_counter() - t0) * 1e3
+                w.timing["mapping_handoff"] = (time.perf_counter() - t0) * 1e3
             else:
-                timing["mapping"] = (time.perf_counter() - t0) * 1e3
+                w.timing["mapping"] = (time.perf_counter() - t0) * 1e3
                 self._publish_keyframe(kf, result.stats)
-        if kdec.is_keyframe and first:
-            self.n_keyframes = 1
-            self._publish_keyframe(kf, stats)
+        return kdec
 
-        if moved_on and not kdec.is_keyframe and cfg.mapping.prune_moved_on:
-            # An excluded object judged dynamic again has moved on from its probation copy: it
-            # would stand in the map as a ghost until the next keyframe, which re-seeds it.
-            stale = self.gaussians.select_objects(moved_on)
-            self.map_worker.edit_prune(self.gaussians.uids[stale])
-            if self.map_worker.threaded:   # (inline, the edit pruned this very map)
-                self.gaussians.prune(stale)
+    def _prune_moved_on(self, w: _FrameWork, kdec: KeyframeDecision) -> None:
+        """An excluded object judged dynamic again has moved on from its probation copy: it
+        would stand in the map as a ghost until the next keyframe, which re-seeds it."""
+        if not (w.moved_on and not kdec.is_keyframe and self.cfg.mapping.prune_moved_on):
+            return
+        stale = self.gaussians.select_objects(w.moved_on)
+        self.map_worker.edit_prune(self.gaussians.uids[stale])
+        if self.map_worker.threaded:   # (inline, the edit pruned this very map)
+            self.gaussians.prune(stale)
 
-        objects = [self._object_decision(oid, decision, flows, conflicts, free, dynamic_by, excluded) for oid in present]
+    def _publish(self, w: _FrameWork, pose_c2w: np.ndarray, kdec: KeyframeDecision, threads: int,
+                 params_changed: Iterable[str], t_start: float) -> FrameProcessed:
+        """The frame's event, with its objects' decisions and (optionally) thumbnails."""
+        objects = [self._object_decision(oid, w.decision, w.flows, w.conflicts, w.free, w.dynamic_by, w.excluded)
+                   for oid in w.present]
         self._update_ate()
+        timing = w.timing
         timing["total"] = (time.perf_counter() - t_start) * 1e3 + timing.get("segmentation", 0.0)
         event = FrameProcessed(
-            frame=frame.index, timestamp=frame.timestamp, pose_c2w=pose_c2w, keyframe=kdec.is_keyframe,
-            lambda_a=lam, theta=cfg.dynamics.theta, objects=objects,
-            background_loss_flow=[float(v) for v in flows.flow(0)] if flows is not None else [],
-            iterations=iters, timing_ms=timing, flags=flags, ate_cm_so_far=self._ate_cm,
+            frame=w.frame.index, timestamp=w.frame.timestamp, pose_c2w=pose_c2w, keyframe=kdec.is_keyframe,
+            lambda_a=w.lam, theta=self.cfg.dynamics.theta, objects=objects,
+            background_loss_flow=[float(v) for v in w.flows.flow(0)] if w.flows is not None else [],
+            iterations=w.iters, timing_ms=timing, flags=w.flags, ate_cm_so_far=self._ate_cm,
             n_gaussians=len(self.gaussians), n_keyframes=self.n_keyframes, params_changed=list(params_changed),
             threads=threads,
         )
         if self.thumbnail_width > 0:
             t0 = time.perf_counter()
-            event.images = frame_thumbnails(frame.rgb, last_render, id_image, self.thumbnail_width)
+            event.images = frame_thumbnails(w.frame.rgb, w.last_render, w.id_image, self.thumbnail_width)
             timing["thumbnails"] = (time.perf_counter() - t0) * 1e3
         self.n_frames += 1
         self.bus.publish(event)
