@@ -17,3 +17,8 @@ class DatasetError(GassidyError):
 
 class SegmentationError(GassidyError):
     """A mask file or segmentation model that cannot be used."""
+
+
+class RunFolderError(GassidyError):
+    """A run output folder (map.ply, decisions.jsonl, trajectory.txt, camera.json) that
+    cannot be used, e.g. by `gassidy export`."""

@@ -626,6 +626,36 @@ def test_export_buttons_on_a_finished_run(live_run):
         assert path.read_bytes() == (out / name).read_bytes()   # finished: the core's own files
 
 
+def test_export_mesh_button_writes_the_mesh_and_shows_it(live_run):
+    import trimesh
+
+    viewer, out = live_run
+    assert "mesh" in viewer.panels.export_buttons
+    viewer.panels._export(SimpleNamespace(client=None), "mesh")   # what a click runs
+    path = out / "export" / "background.glb"
+    assert viewer.panels.export_message.content == f"wrote `{path}`"
+    mesh = trimesh.load(path, force="mesh")
+    assert len(mesh.faces) > 0
+    assert {"trajectory.glb", "background.ply", "scene.glb"} <= {p.name for p in (out / "export").iterdir()}
+    viewer.flush()                                                 # the update thread draws it
+    assert viewer.scene.mesh_faces == len(mesh.faces)
+
+
+
+def test_export_mesh_while_running_uses_the_snapshot(live_run, tmp_path):
+    import shutil
+
+    from app.viewer.export import ExportError, export_mesh
+
+    viewer, out = live_run
+    going = tmp_path / "going"                                     # a run folder before map.ply
+    shutil.copytree(out, going, ignore=lambda _d, names: [n for n in names if n in ("map.ply", "export")])
+    path, mesh = export_mesh(going, snapshot=viewer.history.snapshot, run_finished=False)
+    assert path == going / "export" / "background.glb" and len(mesh.faces) > 0
+    with pytest.raises(ExportError, match="no map yet"):
+        export_mesh(going)
+
+
 def test_restart_runs_again_from_frame_0_with_the_parameters_in_force(live_run):
     viewer, out = live_run
     generation = viewer.history.generation

@@ -13,4 +13,5 @@ COMMAND_MODULES = [
     "app.commands.bench",
     "app.commands.sweep",
     "app.commands.download",
+    "app.commands.export",
 ]

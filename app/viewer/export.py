@@ -6,6 +6,11 @@ writer appends each line in one write). map.ply is written by the core when the 
 ends; while a run is going the export writes the viewer's newest map snapshot instead
 (same 3DGS PLY layout, scales and rotations recovered from the covariances;
 ``keyframe_id`` is 0 there because snapshots do not carry it).
+
+"mesh" writes what `gassidy export` writes (background.glb / .ply, trajectory.glb,
+scene.glb, export.json; gassidy_core/run_export.py) into the same folder, from map.ply once
+the run has finished and from the newest map snapshot while it goes on (the keyframe
+poses, decisions and camera are on disk from the first frame).
 """
 from __future__ import annotations
 
@@ -16,10 +21,10 @@ import numpy as np
 
 from gassidy_core.slam.outputs import DECISIONS_FILE, MAP_FILE, TRAJECTORY_FILE
 
-__all__ = ["EXPORT_DIR", "export_file", "snapshot_to_map", "ExportError", "WHAT"]
+__all__ = ["EXPORT_DIR", "export_file", "export_mesh", "snapshot_to_map", "ExportError", "WHAT"]
 
 EXPORT_DIR = "export"
-WHAT = ("map", "trajectory", "decisions")
+WHAT = ("map", "trajectory", "decisions", "mesh")
 
 
 class ExportError(RuntimeError):
@@ -57,6 +62,8 @@ def export_file(out_dir: str | Path, what: str, *, snapshot=None, run_finished: 
     dest_dir = out_dir / EXPORT_DIR
     if what not in WHAT:
         raise ValueError(f"export: unknown item {what!r}; one of {WHAT}")
+    if what == "mesh":
+        return export_mesh(out_dir, snapshot=snapshot, run_finished=run_finished)[0]
     name = {"map": MAP_FILE, "trajectory": TRAJECTORY_FILE, "decisions": DECISIONS_FILE}[what]
     src = out_dir / name
     dest = dest_dir / name
@@ -75,3 +82,23 @@ def export_file(out_dir: str | Path, what: str, *, snapshot=None, run_finished: 
         raise ExportError(f"{src} does not exist yet: no frame has been processed")
     shutil.copyfile(src, dest)
     return dest
+
+
+def export_mesh(out_dir: str | Path, *, snapshot=None, run_finished: bool = False):
+    """(path of ``OUT/export/background.glb``, the background ``trimesh.Trimesh``): the
+    mesh and trajectory export of the run in ``out_dir``. Raises ExportError when there is
+    no map or no keyframe yet, or the folder cannot be exported (the message says why)."""
+    from gassidy_core.errors import GassidyError
+    from gassidy_core.run_export import BACKGROUND_GLB, export_run
+
+    out_dir = Path(out_dir)
+    gaussians = None
+    if not (run_finished and (out_dir / MAP_FILE).is_file()):
+        if snapshot is None:
+            raise ExportError("no map yet: the first map snapshot arrives after the first keyframe")
+        gaussians = snapshot_to_map(snapshot)
+    try:
+        _, mesh, _ = export_run(out_dir, out_dir / EXPORT_DIR, gaussians=gaussians)
+    except GassidyError as exc:
+        raise ExportError(str(exc)) from None
+    return out_dir / EXPORT_DIR / BACKGROUND_GLB, mesh

@@ -18,7 +18,7 @@ import threading
 import time
 from pathlib import Path
 
-from app.viewer.export import export_file
+from app.viewer.export import export_file, export_mesh
 from app.viewer.history import EventInbox, RunHistory, decode_image
 from app.viewer.panels import Panels
 from app.viewer.scene import SceneView, Throttle
@@ -65,6 +65,7 @@ class LiveViewer:
         self._redraw = False                # the shown frame or a display option changed
         self._map_dirty = False             # a snapshot is waiting for the throttle
         self._drawn_excluded: frozenset[int] | None = None   # the exclusions the shown map was drawn with
+        self._pending_mesh = None           # an exported mesh for the update thread to draw
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="gassidy-viewer-update", daemon=True)
@@ -133,6 +134,12 @@ class LiveViewer:
     def export(self, what: str) -> Path:
         with self.history.lock:
             snap, finished = self.history.snapshot, self.history.finished is not None
+        if what == "mesh":   # written here, drawn by the update thread (the scene's only user)
+            path, mesh = export_mesh(self.session.out_dir, snapshot=snap, run_finished=finished)
+            with self._lock:
+                self._pending_mesh = mesh
+            self.wake()
+            return path
         return export_file(self.session.out_dir, what, snapshot=snap, run_finished=finished)
 
     # ------------------------------------------------------------------ the update thread
@@ -175,6 +182,9 @@ class LiveViewer:
         with self._lock:
             follow, shown, redraw = self._follow, self._shown, self._redraw
             self._redraw = False
+            mesh, self._pending_mesh = self._pending_mesh, None
+        if mesh is not None:
+            self.scene.draw_mesh(mesh)
         n = h.n_processed
         if "frames" in changed or "run" in changed:
             self.panels.set_n_frames(n, n - 1 if follow and n else None)

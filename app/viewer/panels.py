@@ -136,7 +136,8 @@ class Panels:
         with gui.add_folder("Export", expand_by_default=False):
             self.export_buttons = {what: gui.add_button(label) for what, label in
                                    (("map", "Export map PLY"), ("trajectory", "Export trajectory"),
-                                    ("decisions", "Export decision log"))}
+                                    ("decisions", "Export decision log"),
+                                    ("mesh", "Export mesh (GLB, PLY)"))}
             self.export_message = gui.add_markdown(f"writes into `{app.session.out_dir / 'export'}`")
         self._wire()
         server.on_client_connect(self._greet)

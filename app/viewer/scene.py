@@ -116,18 +116,27 @@ class SceneView:
         self._map_kind: str | None = None
         self.n_drawn = 0
         self._gt_node = None
+        self.mesh_faces = 0                 # faces of the exported mesh shown, 0 = none
         server.scene.set_up_direction("-y")
         server.scene.add_grid("/grid", width=6.0, height=6.0, plane="xz", position=(0.0, 1.2, 2.0),
                               cell_size=0.25, section_size=1.0)
 
     def clear(self) -> None:
         """A new run: drop everything drawn for the previous one."""
-        for name in ("/map", "/trajectory/estimate", "/trajectory/ground_truth", "/camera", "/keyframes"):
+        for name in ("/map", "/trajectory/estimate", "/trajectory/ground_truth", "/camera", "/keyframes",
+                     "/export/mesh"):
             try:
                 self.server.scene.remove_by_name(name)
             except Exception:  # noqa: BLE001 - a node that was never drawn
                 pass
         self._map_node, self._map_kind, self.n_drawn, self._gt_node = None, None, 0, None
+        self.mesh_faces = 0
+
+    def draw_mesh(self, mesh) -> None:
+        """The exported background mesh (a ``trimesh.Trimesh`` in the run's world frame,
+        vertex-coloured), replacing the one shown before."""
+        self.server.scene.add_mesh_trimesh("/export/mesh", mesh)
+        self.mesh_faces = int(len(mesh.faces))
 
     def draw_map(self, snapshot, excluded_ids=None) -> None:
         """Upload the map (callers throttle this: it is the heaviest message).

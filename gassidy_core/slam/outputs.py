@@ -10,7 +10,10 @@ Files in ``out_dir``:
   each object exactly :data:`OBJECT_KEYS` (NaN / inf are written as ``null``);
 - ``config.yaml`` — the resolved config (:func:`gassidy_core.config.save_config`);
 - ``metrics.json`` — at the end, ``{"n_frames", "interrupted", "error", "metrics"}``;
-- ``map.ply`` — :func:`gassidy_core.ply.save_ply`, on :meth:`RunWriter.write_map`.
+- ``map.ply`` — :func:`gassidy_core.ply.save_ply`, on :meth:`RunWriter.write_map`;
+- ``camera.json`` — the processing camera ``{"fx", "fy", "cx", "cy", "width", "height"}``
+  the map was built with (from ``RunStarted``), so that a finished run can be rendered
+  again without its dataset (``gassidy export``); read back by :func:`read_camera`.
 
 Durability. Each line is encoded first and handed to the kernel in one ``os.write`` on
 an unbuffered ``O_APPEND`` descriptor, so a process that dies (exception, Ctrl-C, even
@@ -20,7 +23,7 @@ instead of failing on. ``fsync`` additionally protects against an OS crash or po
 loss; it cost about 0.4 ms per call on this project's development disk against a frame
 time of tens to hundreds of milliseconds, so both line files are fsync'ed after every
 frame by default (``fsync_every=1``; raise it on slow network filesystems).
-``metrics.json``, ``config.yaml`` and ``map.ply`` are written to a temporary file and
+``metrics.json``, ``config.yaml``, ``camera.json`` and ``map.ply`` are written to a temporary file and
 renamed into place, so they are either the old or the new version, never half.
 """
 from __future__ import annotations
@@ -53,6 +56,7 @@ __all__ = [
     "CONFIG_FILE",
     "METRICS_FILE",
     "MAP_FILE",
+    "CAMERA_FILE",
     "DECISION_KEYS",
     "OBJECT_KEYS",
     "RunWriter",
@@ -62,6 +66,7 @@ __all__ = [
     "tum_line",
     "TRAJECTORY_HEADER",
     "read_decisions",
+    "read_camera",
 ]
 
 log = logging.getLogger("gassidy.outputs")
@@ -71,6 +76,8 @@ DECISIONS_FILE = "decisions.jsonl"
 CONFIG_FILE = "config.yaml"
 METRICS_FILE = "metrics.json"
 MAP_FILE = "map.ply"
+CAMERA_FILE = "camera.json"
+_CAMERA_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
 
 #: The keys of every decisions.jsonl line, in file order.
 DECISION_KEYS = (
@@ -184,7 +191,7 @@ class RunWriter:
     Subscribe it to the bus with ``RunWriter(out).attach(bus)``, which puts it before the
     bus's other consumers (a viewer subscribed earlier included), so a frame is in the files
     before anyone else sees it:
-    ``RunStarted`` writes config.yaml, every ``FrameProcessed`` appends one trajectory
+    ``RunStarted`` writes config.yaml and camera.json, every ``FrameProcessed`` appends one trajectory
     line and one decisions line, ``RunFinished`` writes metrics.json and closes the files.
     The map is not an event: the system calls :meth:`write_map` with the final map.
 
@@ -235,6 +242,8 @@ class RunWriter:
             self.write_frame(event)
         elif isinstance(event, RunStarted):
             self.write_config(config_from_dict(event.config))
+            if event.intrinsics and all(k in event.intrinsics for k in _CAMERA_KEYS):
+                self.write_camera(event.intrinsics)
         elif isinstance(event, RunFinished):
             self.finish(event)
 
@@ -256,6 +265,13 @@ class RunWriter:
 
     def write_config(self, config: GassidyConfig) -> Path:
         return save_config(config, self.out_dir / CONFIG_FILE)
+
+    def write_camera(self, intrinsics: dict[str, float]) -> Path:
+        """camera.json: the processing intrinsics (fx fy cx cy width height)."""
+        record = {k: (int(intrinsics[k]) if k in ("width", "height") else float(intrinsics[k])) for k in _CAMERA_KEYS}
+        path = self.out_dir / CAMERA_FILE
+        _atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+        return path
 
     def write_map(self, gmap) -> Path:  # gmap: gassidy_core.gaussians.GaussianMap
         return save_ply(gmap, self.out_dir / MAP_FILE)
@@ -367,3 +383,25 @@ def read_decisions(path: str | os.PathLike) -> LinesRead:
         log.warning("%s: the last line is incomplete (the run was killed mid-write): %r", path, torn)
     return LinesRead(records, torn)
 
+
+
+def read_camera(path: str | os.PathLike):
+    """The :class:`~gassidy_core.camera.Intrinsics` of a run's camera.json; GassidyError
+    naming the file and what is wrong when it is missing or malformed."""
+    from gassidy_core.camera import Intrinsics
+
+    path = Path(path)
+    if not path.is_file():
+        raise GassidyError(f"{path} does not exist")
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise GassidyError(f"{path}: not a readable JSON file ({exc})") from None
+    missing = [k for k in _CAMERA_KEYS if not isinstance(record, dict) or k not in record]
+    if missing:
+        raise GassidyError(f"{path}: missing key(s) {', '.join(missing)} (expected {', '.join(_CAMERA_KEYS)})")
+    try:
+        return Intrinsics(float(record["fx"]), float(record["fy"]), float(record["cx"]), float(record["cy"]),
+                          int(record["width"]), int(record["height"]))
+    except (TypeError, ValueError) as exc:
+        raise GassidyError(f"{path}: not a valid camera ({exc})") from None
