@@ -49,7 +49,7 @@ def test_shipped_configs_load(name: str) -> None:
 def test_bonn_inherits_and_overrides() -> None:
     cfg = load_config("bonn")
     assert cfg.mapping.downsample_first == 64
-    assert cfg.mapping.downsample_keyframe == 256
+    assert cfg.mapping.downsample_keyframe == load_config("base").mapping.downsample_keyframe   # not set there
     assert cfg.mapping.probation_factor == 64             # follows downsample_first
 
 
