@@ -56,7 +56,7 @@ def load_extension():
         try:
             from torch.utils.cpp_extension import load
 
-            log.info("building the CPU rasterizer (first use only, ~1 min)...")
+            log.info("loading the CPU rasterizer (compiled on first use, about a minute)...")
             _module = load(
                 name=f"gassidy_cpu_raster_{_cpu_tag()}",
                 sources=[str(p) for p in _SOURCES],
