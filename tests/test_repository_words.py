@@ -1,18 +1,20 @@
 """The repository speaks of the product, not of how it was built.
 
 Every tracked text file (``git ls-files``) is searched for words that belong to the
-development process rather than to the product: iteration numbers ("round 6", "round6",
-"this round", "the speed round"), stop and ticket numbers ("stop 21", "issue 11",
-"issue #4", "the issue's target"), the development machine ("VM"), its speed by the hour
-("a slow hour"), development sessions ("this session", "the previous session") and an
-internal brief the repository does not contain (``SPEC``, ``SPEC §4``, ``SPEC.md``: cite
-docs/design.md's section or the paper's instead). A figure belongs next to what it measured
-("measured on the BONN crowd slice: ..."), not next to when.
+development process rather than to the product: iteration and ticket numbers, the
+development machine and its speed by the hour, development sittings, and an internal brief
+the repository does not contain (cite docs/design.md's section or the paper's instead). A
+figure belongs next to what it measured ("measured on the BONN crowd slice: ..."), not
+next to when.
 
 Product uses stay legal: the viewer's browser client sessions (``app/viewer/session.py``,
 ``SlamSession``, "a viser client session") match none of the patterns, which name the
 process word with the qualifier that makes it one; "rounding", ``round(x, 2)`` and "spec"
-as in ``RunSpec`` do not match either (``SPEC`` is matched in capitals only).
+as in ``RunSpec`` do not match either (the brief's name is matched in capitals only).
+
+This file is scanned too: its patterns and samples write one letter of each word in
+brackets (``[r]ound``: a character class in a pattern, removed by :func:`_spoken` in a
+sample), so they do not spell the words they look for.
 
 Skipped, with the reason:
 
@@ -20,8 +22,7 @@ Skipped, with the reason:
 - ``docs/benchmarks/*.json``: machine-written records, each the ``--json`` output of a
   script in ``benchmarks/``, holding the command line and paths the run was given
   verbatim; rewriting them would falsify the record (the docs pages that cite them are
-  scanned);
-- this file, whose docstring and patterns name the words it looks for.
+  scanned).
 """
 from __future__ import annotations
 
@@ -33,27 +34,31 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SELF = Path(__file__).resolve().relative_to(ROOT).as_posix()
 
 _IGNORE_CASE = [
-    r"(?<![a-z])rounds?[ _-]?#?\d+",                                   # round 6, round6, x_round7.json
-    r"\b(?:this|that|previous|last|next|earlier|later|speed) round\b",  # this round, the speed round
-    r"\bstops? ?#?\d+\b",                                             # stop 21
-    r"\bissues? ?#?\d+",                                              # issue 11, issue #4
-    r"\bissue's\b",                                                   # the issue's target
-    r"\b(?:speed|renderer|real-data|viewer|soak) issue\b",            # the speed issue
-    r"\b(?:slow|slower|fast|faster) hours?\b",                        # in a slow hour
-    r"\b(?:this|previous|earlier|last|next|later|development|dev|coding|working) sessions?\b",
+    r"(?<![a-z])[r]ounds?[ _-]?#?\d+",                                   # an iteration number, also in a file name
+    r"\b(?:this|that|previous|last|next|earlier|later|speed) [r]ound\b",  # an iteration named by when
+    r"\b[s]tops? ?#?\d+\b",                                             # a stop number
+    r"\b[i]ssues? ?#?\d+",                                              # a ticket number
+    r"\b[i]ssue's\b",                                                   # a ticket's target
+    r"\b(?:speed|renderer|real-data|viewer|soak) [i]ssue\b",            # a ticket by its subject
+    r"\b(?:slow|slower|fast|faster) [h]ours?\b",                        # the machine's speed by the hour
+    r"\b(?:this|previous|earlier|last|next|later|development|dev|coding|working) [s]essions?\b",
 ]
 _CASE_SENSITIVE = [
-    r"\bVMs?\b",                                                      # the VM
-    r"\bSPEC\b",                                                      # SPEC §4, SPEC section 5, SPEC.md
+    r"\b[V]Ms?\b",                                                      # the development machine
+    r"\b[S]PEC\b",                                                      # the internal brief, any section
 ]
 PATTERNS = [re.compile(p, re.IGNORECASE) for p in _IGNORE_CASE] + [re.compile(p) for p in _CASE_SENSITIVE]
 
 
+def _spoken(sample: str) -> str:
+    """A sample as it would stand in a file: the bracketed letter without its brackets."""
+    return sample.replace("[", "").replace("]", "")
+
+
 def _skipped(path: str) -> bool:
-    return path == SELF or (path.startswith("docs/benchmarks/") and path.endswith(".json"))
+    return path.startswith("docs/benchmarks/") and path.endswith(".json")
 
 
 def _text(path: Path) -> str | None:
@@ -84,10 +89,12 @@ def hits_in(text: str) -> list[tuple[int, str]]:
 
 
 def test_the_patterns_find_process_words_and_leave_product_words_alone():
-    for bad in ("measured in round 6", "speed_crowd_round7.json is the record", "before this round",
-                "stop 21's CI", "the speed issue", "issue 11, target 3", "see issue #4", "the issue's target",
-                "on the VM", "2-core VMs", "in a slow hour", "this session's second hour",
-                "the previous session", "SPEC §5", "as SPEC section 3 reads", "SPEC.md"):
+    for bad in ("measured in [r]ound 6", "speed_crowd_[r]ound7.json is the record", "before this [r]ound",
+                "[s]top 21's CI", "the speed [i]ssue", "[i]ssue 11, target 3", "see [i]ssue #4",
+                "the [i]ssue's target", "on the [V]M", "2-core [V]Ms", "in a slow [h]our",
+                "this [s]ession's second hour", "the previous [s]ession", "[S]PEC §5",
+                "as [S]PEC section 3 reads", "[S]PEC.md"):
+        bad = _spoken(bad)
         assert hits_in(bad), bad
     for good in ("app/viewer/session.py holds SlamSession", "a viser client session per browser tab",
                  "each tab's session is dropped when it closes", "rounding error in R R^T", "round(x, 2)",
