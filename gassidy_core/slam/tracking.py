@@ -130,7 +130,7 @@ class Tracker:
         state = np.concatenate([np.zeros(6), np.asarray(exposure, dtype=np.float64)])
         optim = Adam(lr) if warm is None else warm.continued(lr)
         history: list[np.ndarray] = []
-        good = state.copy()  # last pose (and exposure) whose loss was finite
+        good, good_start = state.copy(), T_start_np  # last pose (and exposure) whose loss was finite
         converged = nonfinite = False
         # The Gaussians that can reach the view from around the start pose, once per phase.
         subset, objective = self._objective(gmap, T_start_np, frame)
@@ -193,10 +193,9 @@ class Tracker:
         """The background loss L_B at one pose (no gradient): how well the map explains
         the frame from there. NaN when no background pixel is usable."""
         with torch.no_grad():
-            subset = ViewSubset(gmap, T_w2c.to(torch.float32), frame.intrinsics)
-            objective = pose_loss(subset.params, frame.rgb, frame.depth_m, frame.sets, frame.lam, frame.intrinsics,
-                                  self.render_settings, self.cfg.exposure)
-            return float(objective.evaluate(np.zeros(6), T_w2c.to(torch.float64).numpy(), exposure, counts=False)[0])
+            T_np = T_w2c.to(torch.float64).numpy()
+            _, objective = self._objective(gmap, T_np, frame)
+            return float(objective.evaluate(np.zeros(6), T_np, exposure, counts=False)[0])
 
     def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame,
                exposure: tuple[float, float] = (0.0, 0.0)) -> tuple[PhaseResult, LossFlows]:
