@@ -28,11 +28,6 @@ tracking:
   resolution_scale: 0.5  # (0, 1]; tracking renders at this fraction of the processing resolution
   pyramid_levels: 1      # >= 1; tracking pyramid levels, each half the size of the one above: the coarse
                          # phase (the loss flows) runs on the coarsest, the fine phase on the finest
-  fine_solver: adam      # adam (Adam on L_B + included L_O, the paper's reading) | gauss_newton (dense
-                         # RGB-D Gauss-Newton against the map rendered at the coarse pose and the previous frame)
-  previous_frame_weight: 1.0  # >= 0; gauss_newton: the previous frame's weight against the map's (0 = map alone)
-  gn_levels: 3           # >= 1; gauss_newton: pyramid levels
-  gn_iters: 10           # >= 1; gauss_newton: iterations per level
 
 dynamics:
   theta: 0.999           # (0, 1); dynamic this frame when P(dynamic) > theta

@@ -327,16 +327,6 @@ class TrackingConfig(_Section):
     pyramid_levels: int = _field(
         1, "tracking image pyramid levels, each half the size of the one above: the coarse phase (the loss flows) "
         "runs on the coarsest, the fine phase on the finest (1 = both at resolution_scale)", range=(1, None))
-    fine_solver: Literal["adam", "gauss_newton"] = _field(
-        "adam", "fine phase: adam = Adam on L_B + the included objects' L_O (the paper's reading); "
-        "gauss_newton = dense RGB-D Gauss-Newton against the map rendered at the coarse pose (the same pixels) "
-        "and the previous frame",
-    )
-    previous_frame_weight: float = _field(
-        1.0, "gauss_newton: weight of the previous frame against the map's (0 = the map alone)", range=(0, None)
-    )
-    gn_levels: int = _field(3, "gauss_newton: image pyramid levels", range=(1, None))
-    gn_iters: int = _field(10, "gauss_newton: iterations per pyramid level", range=(1, None))
 
 
 @dataclass(frozen=True)
@@ -578,7 +568,18 @@ def field_help(section: str, key: str) -> str:
 # --------------------------------------------------------------------------------------
 
 
+#: Keys of earlier versions that no longer exist, and why: an old config or run folder's
+#: config.yaml names them, and the user should learn what happened, not only that the key is unknown.
+RETIRED_KEYS = {
+    **{f"tracking.{key}": "the Gauss-Newton fine phase was removed (no clear gain over Adam; its figures are in "
+                          "docs/experiments.md); delete the key"
+       for key in ("fine_solver", "previous_frame_weight", "gn_levels", "gn_iters")},
+}
+
+
 def _unknown_key(key: str, section: str | None, valid: Sequence[str], origin: str | None) -> ConfigError:
+    if key in RETIRED_KEYS:
+        return ConfigError(f"config key '{key}'{_where(origin)} no longer exists: {RETIRED_KEYS[key]}")
     name = key.rsplit(".", 1)[-1]
     close = difflib.get_close_matches(name, valid, n=1)
     hint = f" (did you mean '{close[0]}'?)" if close else ""

@@ -139,6 +139,19 @@ def test_unknown_key_message(tmp_path: Path) -> None:
     assert "valid keys of 'tracking': coarse_iters, fine_max_iters, fine_tol" in msg
 
 
+def test_a_retired_key_says_it_was_removed_and_why(tmp_path: Path) -> None:
+    """An older config (or a run folder's config.yaml) naming the removed Gauss-Newton keys
+    learns that they are gone, from which file, and where the figures are."""
+    path = _write(tmp_path / "old.yaml", "tracking:\n  fine_solver: gauss_newton\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    msg = str(info.value)
+    assert "'tracking.fine_solver'" in msg and "old.yaml" in msg
+    assert "no longer exists" in msg and "docs/experiments.md" in msg
+    with pytest.raises(ConfigError, match="tracking.gn_iters.*no longer exists"):
+        load_config(overrides=["tracking.gn_iters=5"])
+
+
 def test_unknown_section_message(tmp_path: Path) -> None:
     path = _write(tmp_path / "x.yaml", "trackng:\n  coarse_iters: 30\n")
     with pytest.raises(ConfigError, match=r"unknown config section 'trackng' in .*x\.yaml \(did you mean 'tracking'\?\); valid sections: render, loss"):

@@ -2,6 +2,8 @@
 autograd path (render + component_losses + autograd)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,7 @@ from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_exp, se3_inverse, se3_pose_gradient
 from gassidy_core.render import RenderSettings
 from gassidy_core.render.cpu import available as cpu_available
+from gassidy_core.slam.losses import apply_exposure
 from gassidy_core.slam.pose_loss import AutogradPoseLoss, FusedPoseLoss, pose_loss
 from gassidy_core.slam.tracking import make_tracking_frame
 
@@ -147,3 +150,13 @@ def test_numpy_set_combination_matches_autograd_of_combine_set_sums():
     # The counts (columns 2, 3) are not differentiable quantities: only the error sums carry gradient.
     assert np.allclose(grad[:, :2], s.grad.numpy()[:, :2], rtol=1e-12, atol=0)
     assert not grad[:, 2:].any() and grad[0, 0] > 0
+
+
+def test_apply_exposure_is_the_affine_model():
+    """exp(a) * colour + b, the identity at a = b = 0, and its gradient on a."""
+    c = torch.rand(4, 4, 3)
+    assert apply_exposure(c, 0.0, 0.0) is c
+    np.testing.assert_allclose(apply_exposure(c, math.log(1.5), -0.1).numpy(), (1.5 * c - 0.1).numpy(), rtol=1e-6)
+    a = torch.tensor(0.2, requires_grad=True)
+    apply_exposure(c, a, 0.0).sum().backward()
+    assert float(a.grad) == pytest.approx(float((c * math.exp(0.2)).sum()), rel=1e-5)

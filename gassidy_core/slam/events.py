@@ -49,7 +49,6 @@ FLAGS = (
     "fine_rejected",      # the fine phase's pose was implausible; the coarse phase's stands
     "tracking_rejected",  # neither phase's pose was plausible; the previous pose stands (no keyframe)
     "recovered",          # tracked again after one or more rejected frames
-    "gauss_newton_rejected",  # tracking.fine_solver gauss_newton: the alignment was not accepted
 )
 
 

@@ -47,7 +47,6 @@ from gassidy_core.slam.events import (
 )
 from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda
-from gassidy_core.slam.odometry import Reference, align_frame
 from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
 from gassidy_core.slam.map_worker import MappingResult, MapWorker
 from gassidy_core.slam.threads import ThreadBudget, set_thread_team, thread_team, usable_cores
@@ -61,7 +60,6 @@ ATE_EVERY = 10  # frames between running-ATE updates (an SVD over all poses so f
 UNUSABLE_ID = -1     # id-image value of pixels no tracking loss may use (SlamSystem._mask_unusable)
 GHOST_ALPHA = 0.1    # rendered weight of excluded objects' Gaussians above which a pixel is a ghost
 UNCOVERED_ALPHA = 0.5  # rendered opacity below which the map does not cover a pixel
-GN_MIN_ALPHA = 0.95  # rendered opacity a pixel needs to serve as reference of the Gauss-Newton fine phase
 
 
 def _within_motion_cap(step: torch.Tensor, frames: int = 1) -> bool:
@@ -150,7 +148,6 @@ class _FrameWork:
     lam: float                      # the adaptive lambda (colour against depth)
     flags: list[str]
     timing: dict[str, float]        # ms per stage
-    observed: TrackingFrame | None = None     # for the next frame's frame-to-frame alignment (gauss_newton)
     first: bool = False             # the frame seeded the map
     T: torch.Tensor | None = None   # [4, 4] world-to-camera pose
     tf: TrackingFrame | None = None           # the fine phase's level
@@ -206,7 +203,6 @@ class SlamSystem:
         # Frames in a row whose tracking was rejected (their pose is the last good one's): the
         # camera went on moving meanwhile, so the next frame may be that many steps away.
         self._frames_lost = 0
-        self._previous = None        # the last frame at tracking resolution (the Gauss-Newton fine phase)
         self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
         self._excluded_at_keyframe: dict[int, int] = {}  # per object: keyframe count when it was last excluded
         # The last frames' depth at tracking resolution and their poses (free-space evidence).
@@ -345,38 +341,6 @@ class SlamSystem:
         masked = id_image.copy()
         masked[unusable] = UNUSABLE_ID
         return masked
-
-    def _fine_gauss_newton(self, tf, T_start: torch.Tensor, exposure: tuple[float, float],
-                           included: set[int]) -> PhaseResult:
-        """The fine phase by Gauss-Newton (``tracking.fine_solver: gauss_newton``).
-
-        References: the map rendered at ``T_start`` (the coarse pose), on the pixels the
-        fine phase uses (background and the included objects, not ghosts, where the map is
-        opaque), lambda-weighted like L_t; and the previous frame as observed (its
-        background pixels with depth) at its own pose, weighted by
-        ``tracking.previous_frame_weight``. The map bounds the drift; the previous frame
-        is an unbiased picture of the same surfaces (the map's rendered depth sits a few
-        millimetres in front of what it was fitted to), so together they are better than
-        either (measured: docs/experiments.md). A rejected alignment keeps ``T_start``."""
-        t = self.cfg.tracking
-        with torch.no_grad():
-            ref = render_map(self.gaussians, T_start.to(torch.float32), tf.intrinsics, self.render_settings)
-        ids = tf.id_image
-        usable = ids == 0
-        if included:
-            usable |= torch.isin(ids, torch.tensor(sorted(included), dtype=ids.dtype))
-        # Only opaque pixels: at partial coverage the render is darkened by the black background.
-        refs = [Reference(ref.color, ref.depth, usable & (ref.alpha > GN_MIN_ALPHA) & (ref.depth > 0),
-                          T_start.to(torch.float64), 1.0, tf.lam, exposure)]
-        prev = self._previous
-        if t.previous_frame_weight > 0 and prev is not None and prev.rgb.shape == tf.rgb.shape:
-            T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))
-            refs.append(Reference(prev.rgb, prev.depth_m, (prev.depth_m > 0) & (prev.id_image == 0), T_prev,
-                                  t.previous_frame_weight))
-        t0 = time.perf_counter()
-        res = align_frame(refs, tf.rgb, tf.depth_m, tf.intrinsics, T_start, levels=t.gn_levels, iters=t.gn_iters)
-        return PhaseResult(res.T_w2c, res.iterations, np.zeros((0, 1)), converged=res.ok,
-                           time_ms=(time.perf_counter() - t0) * 1e3, exposure=res.exposures[0])
 
     def _flows_frames_needed(self, present: list[int], excluded_now: set[int]) -> dict[int, int]:
         """Frames in a row the flows alone must call each object dynamic: one, as the paper,
@@ -544,12 +508,8 @@ class SlamSystem:
             log.warning("frame %d (%s): no valid depth; tracking on colour only", frame.index, frame.stem)
         else:
             lam = adaptive_lambda(depth, cfg.loss.lambda_lo, cfg.loss.lambda_up)
-        # This frame at tracking resolution, for the next frame's frame-to-frame alignment.
-        observed = make_tracking_frame(frame.rgb, depth, id_image, [], self.intrinsics, lam,
-                                       cfg.tracking.resolution_scale) if cfg.tracking.fine_solver == "gauss_newton" \
-            else None
         return _FrameWork(frame=frame, id_image=id_image, present=sorted({i.id for i in instances}), depth=depth,
-                          has_depth=has_depth, lam=lam, flags=flags, timing=timing, observed=observed)
+                          has_depth=has_depth, lam=lam, flags=flags, timing=timing)
 
     def _keyframe_of(self, w: _FrameWork, index: int, exposure: tuple[float, float] | None = None) -> Keyframe:
         rgb = torch.as_tensor(w.frame.rgb, dtype=torch.float32) / 255.0
@@ -616,19 +576,14 @@ class SlamSystem:
                 self.tracker.background_loss(self.gaussians, coarse.T_w2c, tf, coarse.exposure):
             T_fine = T_guess
         included = set(w.present) - w.excluded
-        if cfg.tracking.fine_solver == "gauss_newton":
-            fine = self._fine_gauss_newton(tf, T_fine, coarse.exposure, included)
-            if not fine.converged:
-                w.flags.append("gauss_newton_rejected")
-        else:
-            fine = self.tracker.fine(self.gaussians, T_fine, tf, included, coarse.exposure, coarse)
+        fine = self.tracker.fine(self.gaussians, T_fine, tf, included, coarse.exposure, coarse)
         w.timing["fine"] = fine.time_ms
         self._accept_pose(w, coarse, fine, tf)
         w.iters = (coarse.iterations, fine.iterations)
         if coarse.nonfinite or fine.nonfinite:
             w.flags.append("nonfinite_loss")
             log.warning("frame %d (%s): non-finite loss, pose update rejected", frame.index, frame.stem)
-        if cfg.tracking.fine_solver == "adam" and cfg.tracking.fine_max_iters and not fine.converged \
+        if cfg.tracking.fine_max_iters and not fine.converged \
                 and not fine.nonfinite:
             w.flags.append("tracking_not_converged")
         w.last_render = fine.last_render or coarse.last_render
@@ -704,8 +659,6 @@ class SlamSystem:
         self.poses_c2w.append(pose_c2w)
         if self._wants_free_space and w.fine_level is not None and not w.lost:
             self._depth_history.append((w.fine_level.depth_m.numpy(), w.T.numpy()))
-        tracked = w.first or len(self.gaussians) and not w.lost
-        self._previous = w.observed if (w.observed is not None and tracked) else None
         self.timestamps.append(w.frame.timestamp)
         return pose_c2w
 
