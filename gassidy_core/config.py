@@ -571,9 +571,9 @@ def field_help(section: str, key: str) -> str:
 #: Keys of earlier versions that no longer exist, and why: an old config or run folder's
 #: config.yaml names them, and the user should learn what happened, not only that the key is unknown.
 RETIRED_KEYS = {
-    **{f"tracking.{key}": "the Gauss-Newton fine phase was removed (no clear gain over Adam; its figures are in "
-                          "docs/experiments.md); delete the key"
-       for key in ("fine_solver", "previous_frame_weight", "gn_levels", "gn_iters")},
+    f"tracking.{key}": "the Gauss-Newton fine phase was removed (no clear gain over Adam; its figures are in "
+                       "docs/experiments.md); delete the key"
+    for key in ("fine_solver", "previous_frame_weight", "gn_levels", "gn_iters")
 }
 
 

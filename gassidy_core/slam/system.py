@@ -583,8 +583,7 @@ class SlamSystem:
         if coarse.nonfinite or fine.nonfinite:
             w.flags.append("nonfinite_loss")
             log.warning("frame %d (%s): non-finite loss, pose update rejected", frame.index, frame.stem)
-        if cfg.tracking.fine_max_iters and not fine.converged \
-                and not fine.nonfinite:
+        if cfg.tracking.fine_max_iters and not fine.converged and not fine.nonfinite:
             w.flags.append("tracking_not_converged")
         w.last_render = fine.last_render or coarse.last_render
 
