@@ -16,7 +16,7 @@ loss:                    # lambda_a = lambda_lo + (lambda_up - lambda_lo) * inva
 tracking:
   coarse_iters: 40       # >= 2; coarse-phase iterations K (background loss; yields the loss flows)
   fine_max_iters: 100    # >= 0; iteration cap of the fine phase
-  fine_tol: 4.0e-4       # > 0; fine phase stops when the pose update norm falls below this
+  fine_patience: 5       # >= 1; fine phase stops when its loss made no new minimum for this many iterations (keeps the minimum's pose)
   lr_rotation: 0.005     # > 0; Adam, per iteration (measured: recovers 3 cm / 2 deg, tests/test_tracking.py)
   lr_translation: 0.005  # > 0
   fine_lr_decay: 0.97    # (0, 1]; fine-phase learning rates shrink by this factor per iteration
@@ -74,6 +74,9 @@ mapping:
   lr_opacity: 0.05
   lr_scales: 1.0e-3
   lr_rotations: 1.0e-3
+  optimise_poses: false  # refine the window keyframes' poses and exposures with the map (oldest fixed)
+  lr_pose_translation: 1.0e-3  # > 0; optimise_poses: per-iteration rate of a keyframe's translation (m)
+  lr_pose_rotation: 1.0e-3     # > 0; the same for its rotation (rad)
   threaded: true         # map keyframes on their own thread while tracking goes on; no new keyframe until
                          # the last one's map is in
   join_frames: 2         # >= 1; threaded + slam.deterministic: a keyframe's map is taken exactly this many

@@ -296,11 +296,12 @@ class TrackingConfig(_Section):
         40, "coarse-phase iterations K (background loss only; loss flows need >= 2 samples)", range=(2, None)
     )
     fine_max_iters: int = _field(100, "iteration cap of the fine phase", range=(0, None))
-    # 4e-4 (a 0.4 mm / 0.02 deg step) with the warm start below: crowd 3.47 cm against 3.57
-    # (2e-4, fresh Adam), fr1/rpy 5.01 against 9.26, 20 fine iterations against 29
-    # (docs/design.md §4). 2e-4 was within 0.1 cm of 1e-4 on synthetic walking.
-    fine_tol: float = _field(
-        4e-4, "the fine phase stops when the pose update norm falls below this", **_POSITIVE
+    # On the loss, not on Adam's step norm: the rate bounds that step, so a norm stop ended
+    # the phase where the decayed rate fell below the tolerance, converged or not.
+    # (docs/experiments.md: the measurements behind 5 on all three real slices.)
+    fine_patience: int = _field(
+        5, "the fine phase stops when its loss has reached no new minimum for this many iterations, and keeps "
+        "the pose of the minimum", range=(1, None)
     )
     lr_rotation: float = _field(0.005, "learning rate of the rotation part of the pose update", **_POSITIVE)
     lr_translation: float = _field(0.005, "learning rate of the translation part of the pose update", **_POSITIVE)
@@ -425,6 +426,16 @@ class MappingConfig(_Section):
     lr_opacity: float = _field(0.05, "learning rate of the opacity logits", **_POSITIVE)
     lr_scales: float = _field(1e-3, "learning rate of the log-scales", **_POSITIVE)
     lr_rotations: float = _field(1e-3, "learning rate of the quaternions", **_POSITIVE)
+    optimise_poses: bool = _field(
+        False, "refine the window keyframes' poses and exposures together with the map (MonoGS's back end); "
+        "the oldest keyframe of the window stays fixed (gauge)"
+    )
+    lr_pose_translation: float = _field(
+        1e-3, "optimise_poses: learning rate of a keyframe pose's translation update (metres per iteration)",
+        **_POSITIVE)
+    lr_pose_rotation: float = _field(
+        1e-3, "optimise_poses: learning rate of a keyframe pose's rotation update (radians per iteration)",
+        **_POSITIVE)
     threaded: bool = _field(
         True, "map keyframes on a thread of their own while the next frames are tracked (MonoGS's back end); "
         "no new keyframe is taken until the last one's map is in"
@@ -574,6 +585,9 @@ RETIRED_KEYS = {
     f"tracking.{key}": "the Gauss-Newton fine phase was removed (no clear gain over Adam; its figures are in "
                        "docs/experiments.md); delete the key"
     for key in ("fine_solver", "previous_frame_weight", "gn_levels", "gn_iters")
+} | {
+    "tracking.fine_tol": "the fine phase stops on its loss now, not on the pose update's norm; use "
+                         "tracking.fine_patience (iterations without a new minimum) and delete the key",
 }
 
 

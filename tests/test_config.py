@@ -136,7 +136,7 @@ def test_unknown_key_message(tmp_path: Path) -> None:
     assert "unknown config key 'tracking.coarse_iter'" in msg
     assert "tum.yaml" in msg
     assert "did you mean 'coarse_iters'" in msg
-    assert "valid keys of 'tracking': coarse_iters, fine_max_iters, fine_tol" in msg
+    assert "valid keys of 'tracking': coarse_iters, fine_max_iters, fine_patience" in msg
 
 
 def test_a_retired_key_says_it_was_removed_and_why(tmp_path: Path) -> None:
@@ -150,6 +150,8 @@ def test_a_retired_key_says_it_was_removed_and_why(tmp_path: Path) -> None:
     assert "no longer exists" in msg and "docs/experiments.md" in msg
     with pytest.raises(ConfigError, match="tracking.gn_iters.*no longer exists"):
         load_config(overrides=["tracking.gn_iters=5"])
+    with pytest.raises(ConfigError, match="tracking.fine_tol.*no longer exists.*tracking.fine_patience"):
+        load_config(overrides=["tracking.fine_tol=4e-4"])
 
 
 def test_unknown_section_message(tmp_path: Path) -> None:
@@ -240,14 +242,14 @@ def test_overrides_parsed_as_yaml() -> None:
         "tum",
         [
             "tracking.coarse_iters=12",
-            "tracking.fine_tol=1e-5",  # YAML 1.1 would read this as a string
+            "tracking.lr_rotation=1e-5",  # YAML 1.1 would read this as a string
             " dynamics.theta = 0.9 ",
             "dynamics.aic_rule=paper_literal",
             "slam.dynamic=false",
         ],
     )
     assert cfg.tracking.coarse_iters == 12
-    assert cfg.tracking.fine_tol == 1e-5
+    assert cfg.tracking.lr_rotation == 1e-5
     assert cfg.dynamics.theta == 0.9
     assert cfg.dynamics.aic_rule == "paper_literal"
     assert cfg.slam.dynamic is False
@@ -286,7 +288,7 @@ def test_apply_overrides_returns_new_validated_config() -> None:
 
 
 def test_save_load_round_trip(tmp_path: Path) -> None:
-    cfg = load_config("bonn", ["tracking.fine_tol=1e-7", "render.background=[0.25, 0.5, 1]", "data.max_depth_m=4.5"])
+    cfg = load_config("bonn", ["tracking.lr_translation=1e-7", "render.background=[0.25, 0.5, 1]", "data.max_depth_m=4.5"])
     out = save_config(cfg, tmp_path / "run" / "config.yaml")
     assert out.is_file()
     assert "inherit_from" not in out.read_text()

@@ -250,7 +250,7 @@ def test_long_run_interleaved_systems_give_the_result_of_a_run_alone(walking):
     spec = importlib.util.spec_from_file_location("long_run_bench", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    sets = ["mapping.threaded=true", "mapping.join_frames=2"]
+    sets = ["mapping.threaded=true", "mapping.join_frames=2", "keyframes.max_gap=2"]
     alone, ev_alone = run(walking, sets)
     rec, systems = bench.interleaved(walking, load_config("synthetic", SETTINGS + sets), window=4)
     late, early = systems["late"], systems["early"]
@@ -258,6 +258,6 @@ def test_long_run_interleaved_systems_give_the_result_of_a_run_alone(walking):
     assert np.array_equal(_state(late)[1], _state(alone)[1])
     assert np.array_equal(np.stack(early.poses_c2w), np.stack(alone.poses_c2w)[:5])
     assert rec["early_frames"] == [1, 4] and rec["late_frames"] == [10, 13]
-    # Keyframes fall inside both windows here (max_gap 3), so the mapping thread's time counts.
+    # Keyframes fall inside both windows here (max_gap 2), so the mapping thread's time counts.
     assert rec["early_keyframes"] >= 1 and rec["late_keyframes"] >= 1
     assert rec["early_mapping_thread_ms"] > 0 and rec["late_mapping_thread_ms"] > 0

@@ -56,6 +56,24 @@ def test_tracking_recovers_a_perturbed_pose(static_map, xi):
     assert flows.background[-1] < 0.7 * flows.background[0]
 
 
+def test_fine_phase_stops_on_its_loss_and_returns_the_pose_of_its_minimum(static_map):
+    """The fine phase ends once ``fine_patience`` iterations brought no new minimum of its
+    loss, and its pose is the minimum's: the loss re-evaluated there (with the phase's
+    exposure) is the lowest it recorded, whatever the last step did."""
+    cfg, gmap, tf, T_gt = static_map
+    tracker = Tracker(cfg.tracking, RenderSettings())
+    T0 = se3_exp(torch.tensor([0.01, -0.008, 0.006, 0.01, -0.01, 0.005], dtype=torch.float64)) @ T_gt
+    fine = tracker.fine(gmap, T0, tf, set())
+    recorded = fine.losses[:, 0]
+    best = int(np.argmin(recorded))
+    assert fine.converged and fine.iterations < cfg.tracking.fine_max_iters
+    assert fine.iterations == best + 1 + cfg.tracking.fine_patience   # stopped exactly patience after it
+    assert best + 1 < fine.iterations and recorded[-1] > recorded[best]  # the last pose was not the best
+    at_result = tracker.background_loss(gmap, fine.T_w2c, tf, fine.exposure)
+    assert at_result == pytest.approx(recorded[best], rel=1e-5)
+    assert at_result < tracker.background_loss(gmap, T0, tf)
+
+
 def test_nonfinite_loss_keeps_the_last_finite_pose(static_map, monkeypatch):
     cfg, gmap, tf, T_gt = static_map
     import gassidy_core.slam.tracking as tracking
@@ -83,8 +101,9 @@ def test_nonfinite_loss_keeps_the_last_finite_pose(static_map, monkeypatch):
     res = Tracker(cfg.tracking, RenderSettings()).fine(gmap, T0, tf, set())
     assert res.nonfinite and res.iterations == 3
     assert torch.isfinite(res.T_w2c).all()
-    # Two finite iterations were taken; the pose is the one after them, not after the third.
-    assert not torch.allclose(res.T_w2c, T0)
+    # Two finite evaluations: the pose is the lower of those two, not the one the third broke on.
+    at_result = Tracker(cfg.tracking, RenderSettings()).background_loss(gmap, res.T_w2c, tf, res.exposure)
+    assert at_result == pytest.approx(float(np.min(res.losses[:2, 0])), rel=1e-5)
 
 
 def test_system_processes_frames_and_publishes_typed_events():
@@ -201,17 +220,16 @@ def test_warm_started_fine_phase_does_not_kick_the_converged_coarse_pose(static_
     the gradient: from a coarse pose already at the optimum it kicks the pose away. Going
     on from the coarse phase's moments (tracking.fine_warm_start) steps by what the
     gradient history says."""
-    import dataclasses
-
     cfg, gmap, tf, T_gt = static_map
     tracker = Tracker(cfg.tracking, RenderSettings())
     coarse, _ = tracker.coarse(gmap, T_gt, tf)
-    one_step = dataclasses.replace(cfg.tracking, fine_max_iters=1)
     moves = {}
     for warm in (False, True):
-        fine = Tracker(dataclasses.replace(one_step, fine_warm_start=warm), RenderSettings()).fine(
-            gmap, coarse.T_w2c, tf, set(), coarse=coarse)
-        moves[warm] = float(se3_log(fine.T_w2c @ se3_inverse(coarse.T_w2c)).norm())
+        # The phase's first step itself (the fine phase would return the start if that step
+        # raised the loss): one iteration, no patience, at the fine phase's rates.
+        step = tracker._optimise(gmap, coarse.T_w2c, tf, np.ones(1), 1, patience=None,
+                                 lr_scale=cfg.tracking.fine_lr_scale, warm=coarse.optimizer if warm else None)
+        moves[warm] = float(se3_log(step.T_w2c @ se3_inverse(coarse.T_w2c)).norm())
     full_rate = cfg.tracking.fine_lr_scale * min(cfg.tracking.lr_translation, cfg.tracking.lr_rotation)
     assert moves[False] > 0.9 * full_rate * 6 ** 0.5, moves
     assert moves[True] < 0.5 * moves[False], moves

@@ -31,6 +31,7 @@ import numpy as np
 from gassidy_core.slam.events import (
     FrameProcessed,
     KeyframeAdded,
+    KeyframePosesRefined,
     MapChanged,
     MapSnapshot,
     ObjectDecision,
@@ -270,6 +271,9 @@ class RunHistory:
                     self.keyframe_maps = (self.keyframe_maps + [(float(arrival), float(event.mapping_ms))])[
                         -KEYFRAME_RATE_WINDOW:]
                     changed.add("keyframes")
+                elif isinstance(event, KeyframePosesRefined):
+                    if self._refine_poses(event):
+                        changed.add("frames")
                 elif isinstance(event, MapChanged):
                     self.n_gaussians = int(event.n_gaussians)
                 elif isinstance(event, RunFinished):
@@ -279,6 +283,18 @@ class RunHistory:
                 self.snapshot = snapshot
                 changed.add("map")
         return changed
+
+    def _refine_poses(self, ev: KeyframePosesRefined) -> bool:
+        """Mapping refined these keyframes' poses: their frames' trajectory points move."""
+        refined = dict(zip(ev.frames, ev.poses_c2w))
+        moved = False
+        for rec in reversed(self.frames):   # the window's keyframes are recent: found early
+            if rec.frame in refined:
+                rec.pose_c2w = np.asarray(refined.pop(rec.frame), np.float64).copy()
+                moved = True
+            if not refined:
+                break
+        return moved
 
     def _add_frame(self, ev: FrameProcessed, arrival: float) -> None:
         rec = FrameRecord(

@@ -27,6 +27,7 @@ __all__ = [
     "FrameImages",
     "FrameProcessed",
     "KeyframeAdded",
+    "KeyframePosesRefined",
     "MapChanged",
     "MapSnapshot",
     "RunStarted",
@@ -121,6 +122,15 @@ class KeyframeAdded:
 
 
 @dataclass
+class KeyframePosesRefined:
+    """Mapping refined these keyframes' poses with the map (``mapping.optimise_poses``):
+    they replace the poses their frames were tracked at."""
+
+    frames: list[int]             # frame indices (FrameProcessed.frame)
+    poses_c2w: list[np.ndarray]   # each [4, 4] float64, the refined pose
+
+
+@dataclass
 class MapChanged:
     """The Gaussian count changed outside a keyframe update (opacity pruning, restart)."""
 
@@ -164,7 +174,7 @@ class RunFinished:
     error: str | None = None   # the message of the error that ended the run
 
 
-Event = FrameProcessed | KeyframeAdded | MapChanged | MapSnapshot | RunStarted | RunFinished
+Event = FrameProcessed | KeyframeAdded | KeyframePosesRefined | MapChanged | MapSnapshot | RunStarted | RunFinished
 
 Callback = Callable[[Any], None]
 

@@ -18,7 +18,9 @@
   background's, it is classified static and returns after the lifecycle's static frames.
   Without them an object pruned while moving could never look static again.
 
-Camera poses are fixed here (tracking owns them). Deterministic: pixel sampling and the
+Camera poses are fixed here (tracking owns them) unless ``mapping.optimise_poses``: then the
+window's keyframes but its oldest are refined with the map (:mod:`.window_poses`), and the
+refined poses go back in :attr:`MappingStats.refined_poses`. Deterministic: pixel sampling and the
 keyframe order use a generator seeded from the keyframe index.
 """
 from __future__ import annotations
@@ -40,6 +42,7 @@ from gassidy_core.render.culling import ViewSubset, in_view, reaches_boxes
 from gassidy_core.slam.adam import TensorAdam
 from gassidy_core.slam.losses import apply_exposure, isotropic_scale_regulariser, masked_loss
 from gassidy_core.slam.threads import set_thread_team
+from gassidy_core.slam.window_poses import WindowPoses
 
 # The paper's seeding factors (32 / 128 on TUM) are for 640x480 frames; at another
 # processing resolution the same number of Gaussians is seeded (see seed_gaussians).
@@ -53,7 +56,8 @@ SEED_SIGMA_SPACING = 0.6
 # within this fraction of its observed depth.
 EXPLAINED_DEPTH_FRAC = 0.05
 # Mapping's poses are fixed, so its view culling needs a margin only for the means' drift
-# during a fit (lr_means 1e-4 x 40 iterations is millimetres): 2 cm and no rotation.
+# during a fit: 2 cm and no rotation. (Adam moves a mean by at most lr_means per iteration;
+# one that drifts into the view from further out is fitted by the next job that sees it.)
 MAP_VIEW_TRANSLATION_M = 0.02
 #: The probation fit renders only the Gaussians that can draw in the fitted objects' pixel
 #: boxes (the same fit, bit for bit); set False to render every one in view (the tests
@@ -70,7 +74,7 @@ class Keyframe:
     rgb: Tensor                 # [H, W, 3] float in [0, 1]
     depth_m: Tensor             # [H, W], 0 = invalid
     id_image: Tensor            # [H, W] int64 object ids, 0 = background
-    T_w2c: Tensor               # [4, 4] float32, fixed
+    T_w2c: Tensor               # [4, 4] float32 as tracked (refined here with mapping.optimise_poses)
     lam: float
     excluded_ids: set[int] = field(default_factory=set)  # excluded when it was taken
     exposure: tuple[float, float] = (0.0, 0.0)  # (log gain, bias) tracking found for it
@@ -85,6 +89,8 @@ class MappingStats:
     final_loss: float = float("nan")
     time_ms: float = 0.0
     n_carved: int = 0           # seen through by the keyframe (carve_free_space)
+    # mapping.optimise_poses: {frame index: refined world-to-camera pose [4, 4] float64}
+    refined_poses: dict[int, Tensor] = field(default_factory=dict)
 
 
 class Mapper:
@@ -220,7 +226,8 @@ class Mapper:
 
     def _optimise(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
                   rng: torch.Generator, only_ids: set[int] | None = None, trainable: Tensor | None = None,
-                  boxes: list[tuple[int, int, int, int]] | None = None) -> float:
+                  boxes: list[tuple[int, int, int, int]] | None = None,
+                  poses: WindowPoses | None = None) -> float:
         """Adam on ``keyframes`` (the newest every other iteration) over the Gaussians that
         can reach one of their views (:func:`~gassidy_core.render.culling.in_view`); the
         rest of the map would draw nothing there and keeps its state, so the cost follows
@@ -232,6 +239,7 @@ class Mapper:
         boxes              # with only_ids and trainable: the pixel boxes of those objects in the
                            # one keyframe; the frozen Gaussians that cannot draw in them are left
                            # out of the renders (the same fit, bit for bit, on a smaller map)
+        poses              # the keyframes' pose and exposure updates, fitted with the map
         """
         if iters == 0 or len(gmap) == 0:
             return float("nan")
@@ -249,7 +257,7 @@ class Mapper:
             index = seen.nonzero().squeeze(1)
             part = gmap.select(seen)
             loss = self._optimise_all(part, keyframes, iters, excluded_now, rng, only_ids,
-                                      None if trainable is None else trainable[index], n_seen)
+                                      None if trainable is None else trainable[index], n_seen, poses)
             with torch.no_grad():
                 for name, t in gmap.parameters().items():
                     t.index_copy_(0, index, getattr(part, name))
@@ -257,11 +265,11 @@ class Mapper:
                     # As if they had been in the fit: its end renormalises every quaternion.
                     gmap.quats[dropped] = torch.nn.functional.normalize(gmap.quats[dropped], dim=1)
             return loss
-        return self._optimise_all(gmap, keyframes, iters, excluded_now, rng, only_ids, trainable, n_seen)
+        return self._optimise_all(gmap, keyframes, iters, excluded_now, rng, only_ids, trainable, n_seen, poses)
 
     def _optimise_all(self, gmap: GaussianMap, keyframes: list[Keyframe], iters: int, excluded_now: set[int],
                       rng: torch.Generator, only_ids: set[int] | None, trainable: Tensor | None,
-                      reg_count: int | None = None) -> float:
+                      reg_count: int | None = None, poses: WindowPoses | None = None) -> float:
         """:meth:`_optimise` on every Gaussian of ``gmap`` (the regulariser averaged as over
         ``reg_count`` Gaussians, default all of them)."""
         frozen = None if trainable is None else ~trainable
@@ -273,7 +281,7 @@ class Mapper:
             t.requires_grad_(True)
         optim = TensorAdam([(params["means"], c.lr_means), (params["colors"], c.lr_colors),
                             (params["opacity_logits"], c.lr_opacity), (params["log_scales"], c.lr_scales),
-                            (params["quats"], c.lr_rotations)])
+                            (params["quats"], c.lr_rotations)] + (poses.groups() if poses is not None else []))
         newest = keyframes[-1]
         loss_value = float("nan")
         wanted = None if only_ids is None else torch.tensor(sorted(only_ids))
@@ -285,8 +293,12 @@ class Mapper:
             # region gets most updates, older views keep it consistent.
             kf = newest if (it % 2 == 0 or len(keyframes) == 1) else keyframes[
                 int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
-            out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
-            color = apply_exposure(out.color, *kf.exposure)
+            if poses is None:
+                out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
+                color = apply_exposure(out.color, *kf.exposure)
+            else:
+                out = render_map(gmap, poses.pose(kf), self.intrinsics, self.render_settings)
+                color = apply_exposure(out.color, *poses.exposure(kf))
             if wanted is not None:
                 if kf.index not in fit_ids:
                     fit_ids[kf.index] = torch.isin(kf.id_image, wanted).to(torch.int64)
@@ -399,11 +411,16 @@ class Mapper:
                 n_new += len(new)
         self.window = (self.window + [kf])[-self.cfg.window_size:]
         rng = torch.Generator().manual_seed(self.seed * 7919 + kf.index)
-        loss = self._optimise(gmap, self.window, self.cfg.iters, excluded_now, rng)
+        poses = None
+        if self.cfg.optimise_poses and len(self.window) > 1:
+            poses = WindowPoses(self.window, self.cfg.lr_pose_translation, self.cfg.lr_pose_rotation)
+        loss = self._optimise(gmap, self.window, self.cfg.iters, excluded_now, rng, poses=poses)
+        refined = poses.write_back() if poses is not None else {}
         if self.cfg.reseed_excluded and excluded_now:
             n_new += self._seed_probation(gmap, kf, excluded_now)
         pruned = self._prune_transparent(gmap, protect=gmap.select_objects(excluded_now))
-        return MappingStats(n_new, n_dyn, pruned, self.cfg.iters, loss, (time.perf_counter() - t0) * 1e3, n_carved)
+        return MappingStats(n_new, n_dyn, pruned, self.cfg.iters, loss, (time.perf_counter() - t0) * 1e3, n_carved,
+                            refined)
 
     def carve_free_space(self, gmap: GaussianMap, kf: Keyframe) -> int:
         """Remove the Gaussians this keyframe sees through (free-space carving, as

@@ -427,7 +427,15 @@ class RunMetrics:
         self.stages = StageTimes()
         self.timestamps: list[float] = []
         self.poses_c2w: list[np.ndarray] = []
+        self._pose_slot: dict[int, int] = {}   # frame index -> its entry in poses_c2w
         self.flag_counts: dict[str, int] = {}
+
+    def refine_poses(self, event) -> None:
+        """Keyframes' refined poses (``KeyframePosesRefined``) replace the tracked ones of
+        frames already added; the trajectory scores use the refined ones."""
+        for frame, pose in zip(event.frames, event.poses_c2w):
+            if frame in self._pose_slot:
+                self.poses_c2w[self._pose_slot[frame]] = np.asarray(pose, dtype=np.float64).copy()
 
     @property
     def n_frames(self) -> int:
@@ -440,6 +448,7 @@ class RunMetrics:
         frame was not segmented). The image scores of a due frame
         (:meth:`images_due`) come separately, from :meth:`add_images`, once the map holds
         the frame's keyframes."""
+        self._pose_slot[event.frame] = len(self.poses_c2w)
         self.timestamps.append(float(event.timestamp))
         self.poses_c2w.append(np.asarray(event.pose_c2w, dtype=np.float64).copy())
         self.stages.add(event.timing_ms)

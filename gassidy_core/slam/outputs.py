@@ -5,7 +5,10 @@ Files in ``out_dir``:
 
 - ``trajectory.txt`` — TUM format ``timestamp tx ty tz qx qy qz qw`` (camera-to-world;
   a ``#`` header line, which evo and the TUM tools skip), one line per processed frame,
-  timestamp with 6 decimals, pose values with 9;
+  timestamp with 6 decimals, pose values with 9; with ``mapping.optimise_poses`` it is
+  rewritten at the end (temporary file and rename) with the keyframes' refined poses
+  (``KeyframePosesRefined``), so that the lines written during the run are the poses as
+  tracked and the final file the poses as refined;
 - ``decisions.jsonl`` — one JSON object per frame, keys exactly :data:`DECISION_KEYS`,
   each object exactly :data:`OBJECT_KEYS` (NaN / inf are written as ``null``);
 - ``config.yaml`` — the resolved config (:func:`gassidy_core.config.save_config`);
@@ -44,6 +47,7 @@ from gassidy_core.ply import save_ply
 from gassidy_core.slam.events import (
     EventBus,
     FrameProcessed,
+    KeyframePosesRefined,
     ObjectDecision,
     RunFinished,
     RunStarted,
@@ -207,6 +211,8 @@ class RunWriter:
         self.n_frames = 0
         self.closed = False
         self._files: list[_LineFile] = []
+        self._lines: dict[int, tuple[float, np.ndarray]] = {}  # frame -> (timestamp, pose) written
+        self._refined = False   # a KeyframePosesRefined changed one of them
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             if not self.out_dir.is_dir():
@@ -244,8 +250,17 @@ class RunWriter:
             self.write_config(config_from_dict(event.config))
             if event.intrinsics and all(k in event.intrinsics for k in _CAMERA_KEYS):
                 self.write_camera(event.intrinsics)
+        elif isinstance(event, KeyframePosesRefined):
+            self.refine_poses(event)
         elif isinstance(event, RunFinished):
             self.finish(event)
+
+    def refine_poses(self, event: KeyframePosesRefined) -> None:
+        """Keyframes' refined poses: trajectory.txt is rewritten with them when the run closes."""
+        for frame, pose in zip(event.frames, event.poses_c2w):
+            if frame in self._lines and tum_line(self._lines[frame][0], pose) is not None:
+                self._lines[frame] = (self._lines[frame][0], np.asarray(pose, np.float64))
+                self._refined = True
 
     def write_frame(self, event: FrameProcessed) -> None:
         """Append the frame's trajectory and decision lines (each one whole write)."""
@@ -259,6 +274,7 @@ class RunWriter:
             log.error("frame %d: pose is not a finite 4x4 matrix; no trajectory line written", event.frame)
         else:
             self._trajectory.write_line(line)
+            self._lines[event.frame] = (event.timestamp, np.asarray(event.pose_c2w, np.float64))
         self.n_frames += 1
         if self.n_frames % self.fsync_every == 0:
             self._sync()
@@ -306,6 +322,9 @@ class RunWriter:
         self._sync()
         self._close_files()
         self.closed = True
+        if self._refined:
+            _atomic_write_text(self._trajectory.path, TRAJECTORY_HEADER + "".join(
+                tum_line(t, pose) for t, pose in self._lines.values()))
 
     def __enter__(self) -> "RunWriter":
         return self

@@ -31,7 +31,7 @@ from gassidy_core.errors import DatasetError, GassidyError
 from gassidy_core.eval.decisions import FrameLabels, load_labels
 from gassidy_core.segmentation.base import Instance, Segmenter
 from gassidy_core.slam.control import RunControl, config_changes
-from gassidy_core.slam.events import EventBus, RunFinished, RunStarted
+from gassidy_core.slam.events import EventBus, KeyframePosesRefined, RunFinished, RunStarted
 from gassidy_core.slam.metrics import IMAGE_EVERY, RunMetrics, as_eval_trajectory
 from gassidy_core.slam.outputs import RunWriter
 
@@ -205,6 +205,7 @@ def run_sequence(dataset: Dataset, segmenter: Segmenter | None, cfg: GassidyConf
     gt = as_eval_trajectory(dataset.gt_trajectory(), f"{dataset.name} ground truth")
     mode = "gassidy" if cfg.slam.dynamic else "baseline"
     metrics = RunMetrics(gt, every=IMAGE_EVERY, info={"sequence": dataset.name, "mode": mode})
+    bus.subscribe(lambda event: metrics.refine_poses(event) if isinstance(event, KeyframePosesRefined) else None)
     n_total = len(dataset)
     interrupted, error, fault = False, None, None
     system = None

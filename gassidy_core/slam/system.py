@@ -42,6 +42,7 @@ from gassidy_core.slam.events import (
     FrameImages,
     FrameProcessed,
     KeyframeAdded,
+    KeyframePosesRefined,
     MapSnapshot,
     ObjectDecision,
 )
@@ -177,6 +178,7 @@ class SlamSystem:
         self.gt_trajectory = gt_trajectory
         self.gaussians = GaussianMap.empty()
         self.poses_c2w: list[np.ndarray] = []
+        self._pose_slot: dict[int, int] = {}   # frame index -> its entry in poses_c2w
         self.timestamps: list[float] = []
         self.class_names: dict[int, str] = {}
         self.n_keyframes = 0
@@ -276,12 +278,28 @@ class SlamSystem:
         self._publish_keyframe(kf, result.stats)
 
     def _publish_keyframe(self, kf: Keyframe, stats: MappingStats) -> None:
+        self._take_refined_poses(stats.refined_poses)
         self.n_keyframes_mapped = kf.index + 1
         pose_c2w = se3_inverse(kf.T_w2c.to(torch.float64)).numpy()
         self.bus.publish(KeyframeAdded(kf.frame, kf.index, pose_c2w, stats.n_new, stats.n_pruned_dynamic,
                                        mapping_ms=stats.time_ms))
         if self.map_snapshots:
             self.bus.publish(self.map_snapshot(kf.frame, kf.excluded_ids))
+
+    def _take_refined_poses(self, refined: dict[int, torch.Tensor]) -> None:
+        """Mapping's refined keyframe poses replace those their frames were tracked at (the
+        constant-velocity guess reads the last two), and go out as one event."""
+        frames, poses = [], []
+        for frame_index, T_w2c in sorted(refined.items()):
+            slot = self._pose_slot.get(frame_index)
+            if slot is None:
+                continue
+            pose_c2w = se3_inverse(T_w2c.to(torch.float64)).numpy()
+            self.poses_c2w[slot] = pose_c2w
+            frames.append(frame_index)
+            poses.append(pose_c2w)
+        if frames:
+            self.bus.publish(KeyframePosesRefined(frames, poses))
 
     def finish(self) -> None:
         """Wait for the keyframe being mapped, install its map and stop the mapping thread
@@ -484,7 +502,8 @@ class SlamSystem:
         pose_c2w = self._record_pose(w)
         kdec = self._keyframe(w, pose_c2w, threads)
         self._prune_moved_on(w, kdec)
-        return self._publish(w, pose_c2w, kdec, threads, params_changed, t_start)
+        # poses_c2w[-1]: mapping inline with optimise_poses may have refined this very frame's pose.
+        return self._publish(w, self.poses_c2w[-1], kdec, threads, params_changed, t_start)
 
     # ------------------------------------------------------------------ the frame's steps
 
@@ -655,6 +674,7 @@ class SlamSystem:
         """Append the frame's pose (camera-to-world) and what later frames compare with."""
         w.T = nearest_rigid(w.T.to(torch.float64))
         pose_c2w = se3_inverse(w.T).numpy()
+        self._pose_slot[w.frame.index] = len(self.poses_c2w)
         self.poses_c2w.append(pose_c2w)
         if self._wants_free_space and w.fine_level is not None and not w.lost:
             self._depth_history.append((w.fine_level.depth_m.numpy(), w.T.numpy()))

@@ -8,7 +8,10 @@ rates for translation and rotation, as MonoGS). Map tensors are not optimised he
   component (background and each object) is recorded at every iteration — the rendering
   loss flows the dynamics decision reads.
 - :meth:`Tracker.fine`: the background plus the objects the lifecycle table lets in,
-  until the pose update falls below ``fine_tol`` or ``fine_max_iters`` is reached.
+  until its loss has reached no new minimum for ``fine_patience`` iterations (or
+  ``fine_max_iters``); the pose of the lowest loss is its result. Adam's step length is
+  bounded by its learning rate, not by the distance to the optimum, so a stop on the step
+  norm ended the phase wherever the decayed rate fell below the tolerance, converged or not.
 
 A non-finite loss or pose stops the phase and keeps the last finite pose (flagged).
 Pixels the map does not cover (rendered opacity below 0.5) take no part in the depth
@@ -112,12 +115,15 @@ class Tracker:
         self.render_settings = render_settings
 
     def _optimise(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, weights: np.ndarray,
-                  max_iters: int, tol: float | None, lr_decay: float = 1.0,
+                  max_iters: int, patience: int | None, lr_decay: float = 1.0,
                   exposure: tuple[float, float] = (0.0, 0.0), lr_scale: float = 1.0,
                   warm: Adam | None = None) -> PhaseResult:
         """Minimise ``sum_c weights[c] * L_c`` over the pose; record every L_c per iteration.
 
         weights: np.ndarray  # [1 + M] 1 for the components that drive the pose, 0 otherwise
+        patience         # stop once the driving loss has made no new minimum for this many
+                         # iterations and return the pose of the minimum (None: run all
+                         # ``max_iters`` and keep the last step, as the coarse phase does)
         exposure         # (a, b) to start from; optimised with the pose when tracking.exposure
         warm             # an earlier phase's optimizer whose moment estimates this one goes on from
         """
@@ -131,6 +137,8 @@ class Tracker:
         optim = Adam(lr) if warm is None else warm.continued(lr)
         history: list[np.ndarray] = []
         good, good_start = state.copy(), T_start_np  # last pose (and exposure) whose loss was finite
+        best, best_start, best_loss, best_it = state.copy(), T_start_np, np.inf, 0  # lowest driving loss
+        best_view = None
         converged = nonfinite = False
         # The Gaussians that can reach the view from around the start pose, once per phase.
         subset, objective = self._objective(gmap, T_start_np, frame)
@@ -141,7 +149,7 @@ class Tracker:
             # Pixel counts (co-visibility) only where the phase may end: every fine iteration,
             # the coarse phase's last (objective.output renders them if it ends early).
             comp = objective.evaluate(state[:6], T_start_np, (float(state[6]), float(state[7])),
-                                      counts=tol is not None or it == max_iters)
+                                      counts=patience is not None or it == max_iters)
             history.append(comp)
             driving = comp[used]
             # NaN = an empty pixel set (no evidence, contributes nothing); inf = broken.
@@ -151,6 +159,14 @@ class Tracker:
             if np.isnan(driving).all():
                 break  # no pixel of the driving components: nothing to optimise on
             good, good_start = state.copy(), T_start_np
+            if patience is not None:
+                total = float(np.nansum(driving))
+                if total < best_loss:
+                    best, best_start, best_loss, best_it = state.copy(), T_start_np, total, it
+                    best_view = (subset, objective.output)   # its render, for the co-visibility
+                elif it - best_it >= patience:
+                    converged = True
+                    break
             g_xi, g_expo = objective.gradient(weights)
             grad = np.concatenate([g_xi, g_expo])
             if not np.isfinite(grad).all():
@@ -161,21 +177,26 @@ class Tracker:
                 # Adam's steps stay near the learning rate however close the optimum is;
                 # shrinking it lets the fine phase settle instead of jittering around it.
                 optim.lr *= lr_decay
-            if tol is not None and float(np.linalg.norm(state[:6] - good[:6])) < tol:
-                converged = True
-                break
             if not within_cull_margin(state[:6]):
                 # The pose left the margin the subset was culled for: cull again around it,
                 # so the Gaussians at the image's edge that it now sees are drawn.
                 T_start_np = se3_exp_np(state[:6]) @ T_start_np
                 state[:6] = 0.0
                 subset, objective = self._objective(gmap, T_start_np, frame)
-        # A phase that ran out normally keeps its last step; one that hit a non-finite loss
-        # falls back to the last pose with a finite loss.
-        final, start = (good, good_start) if (nonfinite or not history) else (state, T_start_np)
+        # A phase with a patience returns its lowest loss; one without keeps its last step;
+        # one that hit a non-finite loss falls back to the last pose with a finite loss.
+        if patience is not None and best_loss < np.inf:
+            final, start = best, best_start
+        elif nonfinite or not history:
+            final, start = good, good_start
+        else:
+            final, start = state, T_start_np
         T = torch.from_numpy(se3_exp_np(final[:6]) @ start)
         losses = np.stack(history) if history else np.zeros((0, weights.size))
-        last_render = objective.output
+        if final is best and best_view is not None:
+            subset, last_render = best_view
+        else:
+            last_render = objective.output
         if last_render is not None:
             last_render = subset.whole_map_output(last_render)
         return PhaseResult(T, it, losses, converged, nonfinite, last_render,
@@ -202,7 +223,8 @@ class Tracker:
         """K iterations on the background loss; returns the phase and the loss flows."""
         weights = np.zeros(1 + len(frame.object_ids))
         weights[0] = 1.0
-        res = self._optimise(gmap, T_start, frame, weights, self.cfg.coarse_iters, tol=None, exposure=exposure)
+        res = self._optimise(gmap, T_start, frame, weights, self.cfg.coarse_iters, patience=None,
+                             exposure=exposure)
         flows = None
         if res.losses.shape[0] >= 2:
             flows = LossFlows(
@@ -213,9 +235,11 @@ class Tracker:
 
     def fine(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, included_ids: set[int],
              exposure: tuple[float, float] = (0.0, 0.0), coarse: PhaseResult | None = None) -> PhaseResult:
-        """``L_B + sum_{j included} L_O(j)`` until the pose update is below ``fine_tol``;
-        with ``tracking.fine_warm_start``, Adam goes on from ``coarse``'s moments."""
+        """``L_B + sum_{j included} L_O(j)`` until it has made no new minimum for
+        ``fine_patience`` iterations; the pose of its minimum. With
+        ``tracking.fine_warm_start``, Adam goes on from ``coarse``'s moments."""
         weights = np.array([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
-        return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters, tol=self.cfg.fine_tol,
+        return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters,
+                              patience=self.cfg.fine_patience,
                               lr_decay=self.cfg.fine_lr_decay, exposure=exposure, lr_scale=self.cfg.fine_lr_scale,
                               warm=coarse.optimizer if (self.cfg.fine_warm_start and coarse is not None) else None)
