@@ -152,7 +152,7 @@ def test_a_phase_that_leaves_the_margin_culls_again_and_draws_the_whole_map():
     tf = make_tracking_frame(rgb, depth, np.zeros(depth.shape, np.int32), [], K, 0.9, 1.0)
     cfg = load_config("synthetic", ["tracking.coarse_iters=100", "tracking.exposure=false"]).tracking
     phase = Tracker(cfg, RenderSettings())._optimise(gmap, torch.eye(4, dtype=torch.float64), tf, np.ones(1),
-                                                     cfg.coarse_iters, tol=None)
+                                                     cfg.coarse_iters, patience=None)
     turned = float(torch.linalg.matrix_norm(phase.T_w2c[:3, :3] - torch.eye(3, dtype=torch.float64)))
     assert turned > 2 * math.sin(math.radians(12.0) / 2) * math.sqrt(2), "the phase stayed in the margin: the test shows nothing"
     culled_at_start = ~in_view(gmap.means, gmap.log_scales, torch.eye(4), K)

@@ -1,9 +1,12 @@
 """`gassidy export`: the static map as a mesh without the excluded people, the trajectory
 as frusta, and clear errors for run folders that cannot be exported.
 
-One short synthetic run (12 frames at 64x48, a keyframe at least every 3 frames) with the
-evidence filter, which keeps a new object out until its frames show it static: the walking
-person is excluded in the first frames, so the mesh must not contain them there.
+One short synthetic run (12 frames at 64x48, a keyframe at least every 3 frames, and a
+fine phase long enough to stop on its loss: cut at 5 iterations, the run tracked 1.65 cm
+off and even the export that keeps every object put no vertex inside the person, so the
+check below had nothing to compare with) with the evidence filter, which keeps a new
+object out until its frames show it static: the walking person is excluded in the first
+frames, so the mesh must not contain them there.
 """
 from __future__ import annotations
 
@@ -19,7 +22,8 @@ from tests.fast_settings import FAST_ARGS
 
 FRAMES = 12
 RUN_ARGS = ["--dataset", "synthetic/walking", "--frames", str(FRAMES), *FAST_ARGS,
-            "--set", "keyframes.max_gap=3", "--set", "dynamics.filter=evidence", "--quiet"]
+            "--set", "keyframes.max_gap=3", "--set", "dynamics.filter=evidence",
+            "--set", "tracking.fine_max_iters=20", "--quiet"]
 #: How far inside the person's ground-truth body a vertex must lie to count. Not 0: the
 #: map is built at the estimated poses (1-3 cm off the ground truth over these frames), the
 #: floor touches the feet and a Gaussian's render spreads over its extent, so background

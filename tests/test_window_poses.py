@@ -29,7 +29,11 @@ def _keyframe(frame, index: int, T_w2c: torch.Tensor) -> Keyframe:
 @pytest.fixture(scope="module")
 def scene():
     seq = generate_sequence("static", n_frames=6, width=W, height=H, seed=2)
-    cfg = load_config("synthetic", ["mapping.optimise_poses=true", "mapping.threaded=false"])
+    # The means at ten times the default rate: a first map that lies on its frame's surface
+    # (at 1e-4 it sits millimetres in front, docs/experiments.md), so that the keyframe's
+    # own pixels, not the map's bias, decide where its pose goes.
+    cfg = load_config("synthetic", ["mapping.optimise_poses=true", "mapping.threaded=false",
+                                    "mapping.lr_means=1e-3"])
     truth = [se3_inverse(torch.as_tensor(f.gt_pose_c2w)) for f in seq.frames]
     mapper = Mapper(cfg.mapping, cfg.loss, seq.frames[0].intrinsics, RenderSettings())
     gmap = GaussianMap.empty()

@@ -323,8 +323,12 @@ class RunWriter:
         self._close_files()
         self.closed = True
         if self._refined:
-            _atomic_write_text(self._trajectory.path, TRAJECTORY_HEADER + "".join(
-                tum_line(t, pose) for t, pose in self._lines.values()))
+            try:
+                _atomic_write_text(self._trajectory.path, TRAJECTORY_HEADER + "".join(
+                    tum_line(t, pose) for t, pose in self._lines.values()))
+            except OSError as exc:   # the tracked poses written during the run stand
+                log.error("cannot rewrite %s with the refined keyframe poses: %s", self._trajectory.path,
+                          exc.strerror or exc)
 
     def __enter__(self) -> "RunWriter":
         return self
