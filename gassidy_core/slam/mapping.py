@@ -293,12 +293,9 @@ class Mapper:
             # region gets most updates, older views keep it consistent.
             kf = newest if (it % 2 == 0 or len(keyframes) == 1) else keyframes[
                 int(torch.randint(len(keyframes) - 1, (1,), generator=rng))]
-            if poses is None:
-                out = render_map(gmap, kf.T_w2c, self.intrinsics, self.render_settings)
-                color = apply_exposure(out.color, *kf.exposure)
-            else:
-                out = render_map(gmap, poses.pose(kf), self.intrinsics, self.render_settings)
-                color = apply_exposure(out.color, *poses.exposure(kf))
+            T_w2c, exposure = (kf.T_w2c, kf.exposure) if poses is None else (poses.pose(kf), poses.exposure(kf))
+            out = render_map(gmap, T_w2c, self.intrinsics, self.render_settings)
+            color = apply_exposure(out.color, *exposure)
             if wanted is not None:
                 if kf.index not in fit_ids:
                     fit_ids[kf.index] = torch.isin(kf.id_image, wanted).to(torch.int64)

@@ -13,7 +13,8 @@ rates for translation and rotation, as MonoGS). Map tensors are not optimised he
   bounded by its learning rate, not by the distance to the optimum, so a stop on the step
   norm ended the phase wherever the decayed rate fell below the tolerance, converged or not.
 
-A non-finite loss or pose stops the phase and keeps the last finite pose (flagged).
+A non-finite loss or pose stops the phase (flagged); it keeps the last finite pose, the
+fine phase the finite one of lowest loss.
 Pixels the map does not cover (rendered opacity below 0.5) take no part in the depth
 term: their rendered depth is not a measurement of the pose.
 """
