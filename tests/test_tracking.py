@@ -1,6 +1,8 @@
 """Tracking and the per-frame system on synthetic frames with exact ground truth."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -9,12 +11,12 @@ from gassidy_core.config import load_config
 from gassidy_core.data.synthetic import generate_sequence
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.geometry import se3_exp, se3_inverse, se3_log
-from gassidy_core.render import RenderSettings
+from gassidy_core.render import RenderSettings, render_map
 from gassidy_core.slam.events import FrameProcessed, KeyframeAdded
 from gassidy_core.slam.mapping import Keyframe, Mapper
 from gassidy_core.slam.metrics import RunMetrics
 from gassidy_core.slam.system import SlamSystem
-from gassidy_core.slam.tracking import Tracker, make_tracking_frame
+from gassidy_core.slam.tracking import Tracker, depth_outliers, make_tracking_frame, without_depth
 
 W, H = 160, 120
 
@@ -265,3 +267,51 @@ def test_a_dropped_frame_jump_is_lost_once_then_recovered_and_never_mapped(tmp_p
     assert metrics.summary(1.0)["tracking"] == {"tracked": len(kept) - 1, "lost": 1, "recovered": 1}
     before = max(errors[k] for k in range(1, 6))
     assert max(errors[k] for k in kept[7:]) < before + 0.01, (errors, "tracked again to the error before the gap")
+
+
+def test_depth_outliers_are_the_pixels_far_beyond_the_frames_median_disagreement():
+    """Judged on the usable pixels with valid observed and rendered depth, in units of the
+    frame's own median disagreement: the same pixels at any depth scale."""
+    rng = np.random.default_rng(0)
+    observed = rng.uniform(1.0, 3.0, (60, 80))
+    rendered = observed + rng.normal(0.0, 0.01, observed.shape)
+    rendered[10:30, 20:40] -= 0.5                  # an unmasked mover in front of the map
+    usable = np.ones_like(observed, dtype=bool)
+    usable[12, 25] = False                         # not judged: left alone
+    observed[14, 25] = 0.0                         # no observed depth: not an outlier
+    expected = np.zeros_like(usable)
+    expected[10:30, 20:40] = True
+    expected[12, 25] = expected[14, 25] = False
+    for scale in (1.0, 10.0):
+        got = depth_outliers(rendered * scale, observed * scale, usable, 10.0)
+        assert np.array_equal(got, expected)
+    assert not depth_outliers(rendered, observed, np.zeros_like(usable), 10.0).any()
+
+
+def test_tracking_without_the_depth_outliers_is_not_pulled_by_an_unmasked_mover(static_map):
+    """A block of the frame half a metre nearer than the map (something moving that no
+    mask covers) pulls the pose when its depth counts; with the pixels the map
+    contradicts beyond ten median disagreements at the start pose left out of the depth
+    term (as SlamSystem does), the pose comes back as on the clean frame."""
+    cfg, gmap, tf, T_gt = static_map
+    depth = tf.depth_m.clone()
+    depth[20:90, 30:100] -= 0.5
+    corrupted = replace(tf, depth_m=depth)
+    # A start pose 1 cm / 0.3 deg off, as the last frame's pose is: the median disagreement
+    # there is about a centimetre, so the block stands out.
+    T0 = se3_exp(torch.tensor([0.008, -0.005, 0.004, 0.004, -0.003, 0.002], dtype=torch.float64)) @ T_gt
+    start = render_map(gmap, T0.float(), tf.intrinsics, RenderSettings())
+    outliers = depth_outliers(start.depth.numpy(), depth.numpy(), np.ones(depth.shape, bool), 10.0)
+    block = np.zeros(depth.shape, bool)
+    block[20:90, 30:100] = True
+    assert outliers[block].mean() > 0.5 and outliers[~block].mean() < 0.05   # most of it, little else
+    tracker = Tracker(cfg.tracking, RenderSettings())
+
+    def error_cm(frame):
+        coarse, _ = tracker.coarse(gmap, T0, frame)
+        fine = tracker.fine(gmap, coarse.T_w2c, frame, set(), coarse=coarse)
+        return 100 * float(se3_log(fine.T_w2c @ se3_inverse(T_gt))[:3].norm())
+
+    pulled, robust = error_cm(corrupted), error_cm(without_depth(corrupted, outliers))
+    assert robust < 0.5, f"{robust:.2f} cm with the outliers left out"
+    assert pulled > 2 * robust, f"{pulled:.2f} cm with them, {robust:.2f} cm without"

@@ -51,7 +51,8 @@ from gassidy_core.slam.losses import adaptive_lambda
 from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
 from gassidy_core.slam.map_worker import MappingResult, MapWorker
 from gassidy_core.slam.threads import ThreadBudget, set_thread_team, thread_team, usable_cores
-from gassidy_core.slam.tracking import PhaseResult, Tracker, TrackingFrame, make_tracking_frame, resize_ids, tracking_pyramid
+from gassidy_core.slam.tracking import (PhaseResult, Tracker, TrackingFrame, depth_outliers, make_tracking_frame,
+                                       resize_ids, tracking_pyramid, without_depth)
 
 log = logging.getLogger("gassidy.slam")
 
@@ -332,7 +333,8 @@ class SlamSystem:
                 return step @ T_prev
         return T_prev
 
-    def _mask_unusable(self, id_image: np.ndarray, excluded: set[int], T_w2c: torch.Tensor) -> np.ndarray:
+    def _mask_unusable(self, id_image: np.ndarray, excluded: set[int], T_w2c: torch.Tensor,
+                       depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """Mark the pixels no tracking loss should use, from one render at the start pose.
 
         - uncovered: the map renders (almost) nothing there (a region never seen, or the
@@ -343,7 +345,7 @@ class SlamSystem:
           no longer hides.
         """
         if not len(self.gaussians):
-            return id_image
+            return id_image, None
         g = self.gaussians
         sel = g.select_objects(excluded) if excluded else torch.zeros(len(g), dtype=torch.bool)
         indicator = sel.to(g.colors.dtype)[:, None].expand(-1, 3).contiguous()
@@ -354,11 +356,15 @@ class SlamSystem:
                          self.intrinsics, self.render_settings)
         unusable = (out.alpha < UNCOVERED_ALPHA).numpy()
         unusable |= (out.color[..., 0] > GHOST_ALPHA).numpy() & (id_image == 0)
+        outliers = None
+        factor = self.cfg.tracking.depth_outlier_factor
+        if depth is not None and factor > 0:
+            outliers = depth_outliers(out.depth.numpy(), depth, (id_image == 0) & ~unusable, factor)
         if not unusable.any():
-            return id_image
+            return id_image, outliers
         masked = id_image.copy()
         masked[unusable] = UNUSABLE_ID
-        return masked
+        return masked, outliers
 
     def _flows_frames_needed(self, present: list[int], excluded_now: set[int]) -> dict[int, int]:
         """Frames in a row the flows alone must call each object dynamic: one, as the paper,
@@ -571,7 +577,7 @@ class SlamSystem:
         T_guess = self._initial_pose()
         T_init = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64)) if w.present else T_guess
         excluded_before = self._excluded_now()
-        ids_coarse = self._mask_unusable(w.id_image, excluded_before, T_init)
+        ids_coarse, outliers = self._mask_unusable(w.id_image, excluded_before, T_init, w.depth)
         # The coarse phase runs on the pyramid's coarsest level, the fine phase on its finest
         # (tracking.pyramid_levels; 1 = both at resolution_scale). Running the fine phase
         # through the levels as well was measured slower on crowd (62 iterations in all
@@ -579,16 +585,20 @@ class SlamSystem:
         pyramid = tracking_pyramid(frame.rgb, w.depth, ids_coarse, w.present, self.intrinsics, w.lam,
                                    cfg.tracking.resolution_scale, cfg.tracking.pyramid_levels)
         w.fine_level = pyramid[0]
-        coarse, w.flows = self.tracker.coarse(self.gaussians, T_init, pyramid[-1], self.exposure)
+        coarse, w.flows = self.tracker.coarse(self.gaussians, T_init, without_depth(pyramid[-1], outliers),
+                                              self.exposure)
         w.timing["coarse"] = coarse.time_ms
         t0 = time.perf_counter()
         self._decide(w, coarse, pyramid, excluded_before)
         w.timing["gmm"] = (time.perf_counter() - t0) * 1e3
         # The fine phase's level; remade when newly excluded objects may leave ghosts too.
-        tf = pyramid[0] if w.excluded == excluded_before else make_tracking_frame(
-            frame.rgb, w.depth, self._mask_unusable(w.id_image, w.excluded, coarse.T_w2c), w.present,
-            self.intrinsics, w.lam, cfg.tracking.resolution_scale)
-        w.tf = tf
+        if w.excluded != excluded_before:
+            ids_fine, outliers = self._mask_unusable(w.id_image, w.excluded, coarse.T_w2c, w.depth)
+            w.tf = make_tracking_frame(frame.rgb, w.depth, ids_fine, w.present, self.intrinsics, w.lam,
+                                       cfg.tracking.resolution_scale)
+        else:
+            w.tf = pyramid[0]
+        tf = without_depth(w.tf, outliers)
         T_fine = coarse.T_w2c
         if cfg.tracking.constant_velocity and not torch.equal(T_guess, T_init) and \
                 self.tracker.background_loss(self.gaussians, T_guess, tf, coarse.exposure) < \

@@ -21,7 +21,7 @@ term: their rendered depth is not a measurement of the pose.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -95,6 +95,32 @@ def tracking_pyramid(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.ndarr
     160x120 on two cores), the fine phase on the first."""
     return [make_tracking_frame(rgb_u8, depth_m, id_image, object_ids, intrinsics, lam, scale / 2 ** k)
             for k in range(levels)]
+
+
+def depth_outliers(rendered_depth: np.ndarray, observed_depth: np.ndarray, usable: np.ndarray,
+                   factor: float) -> np.ndarray:
+    """The usable pixels whose depth the map contradicts by more than ``factor`` times the
+    median disagreement of the usable pixels with valid depth (as SplaTAM's tracking).
+
+    rendered_depth, observed_depth: np.ndarray  # [H, W] metres (observed 0 = invalid)
+    usable: np.ndarray                           # [H, W] bool, the pixels judged
+    returns: np.ndarray                          # [H, W] bool
+    """
+    judged = usable & (observed_depth > 0) & (rendered_depth > 0)
+    if not judged.any():
+        return np.zeros_like(judged)
+    err = np.abs(rendered_depth - observed_depth)
+    return judged & (err > factor * float(np.median(err[judged])))
+
+
+def without_depth(frame: TrackingFrame, outliers: np.ndarray | None) -> TrackingFrame:
+    """``frame`` with the observed depth of ``outliers`` (processing size, bool [H, W])
+    removed: those pixels keep their colour term and lose their depth term."""
+    if outliers is None or not outliers.any():
+        return frame
+    h, w = frame.depth_m.shape
+    drop = torch.from_numpy(resize_ids(outliers.astype(np.int32), w, h) > 0)
+    return replace(frame, depth_m=frame.depth_m.masked_fill(drop, 0.0))
 
 
 @dataclass
