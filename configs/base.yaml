@@ -36,8 +36,9 @@ dynamics:
   aic_rule: lower        # lower (lower AIC wins) | paper_literal (1 component when AIC_2 > 0, as the paper's §IV)
   static_frames_to_return: 3  # >= 1; consecutive static frames before an excluded object is used again
   gmm_max_components: 2  # 1 or 2; 1 = nothing is ever dynamic
-  evidence: flows_and_depth  # flows (the paper: loss flows -> GMM -> theta alone) | flows_and_depth (the map's
-                         # depth at the coarse pose also decides: see depth_conflict and flows_frames)
+  evidence: flows_and_depth  # flows (the paper: loss flows -> GMM -> theta alone) | flows_and_depth (depth at
+                         # the coarse pose also decides: the frame free_space_gap back's, else the map's; see
+                         # depth_conflict and flows_frames)
   depth_margin_m: 0.15   # > 0; an object's pixel observed nearer than the map's surface by more than this disagrees
   depth_conflict: 0.3    # [0, 1]; flows_and_depth: dynamic when more than this share of its pixels disagree
   flows_frames: 2        # >= 1; flows_and_depth: frames in a row the flows alone must call an object dynamic
@@ -50,8 +51,10 @@ dynamics:
   evidence_frames: 3     # >= 1; evidence: frames with evidence a new object needs before it is used
   depth_weight: 1.0      # >= 0; evidence: weight of the in-front-of-map share's vote
   flows_weight: 0.5      # >= 0; evidence: weight of the loss flows' vote, 2 P(dynamic) - 1
-  free_space_gap: 10     # >= 0; evidence: the depth vote is each object's share of pixels where the frame
-                         # this many frames back saw through it (slam/free_space.py); 0 = the map's depth
+  free_space_gap: 10     # >= 0; the depth evidence compares each object with the frame this many frames back:
+                         # its share of pixels where that frame saw through it, or saw it nearer
+                         # (slam/free_space.py), stands in for the map's wherever that frame saw there;
+                         # 0 = the map's depth only
   free_space_even: 0.15  # (0, 1); evidence: the free-space share that votes neither way
   seed: 0                # GMM random seed
 

@@ -349,8 +349,8 @@ class DynamicsConfig(_Section):
     gmm_max_components: int = _field(2, "largest GMM component count tried (1 = never dynamic)", range=(1, 2))
     evidence: Literal["flows", "flows_and_depth"] = _field(
         "flows_and_depth", "what makes an object dynamic: flows = the paper's loss flows -> GMM -> theta alone; "
-        "flows_and_depth = its pixels standing in front of the map's depth (depth_conflict), or the flows "
-        "(flows_frames in a row for an object that came back)"
+        "flows_and_depth = its pixels in the free space of the frame free_space_gap back, or else in front of the "
+        "map's depth (depth_conflict), or the flows (flows_frames in a row for an object that came back)"
     )
     depth_margin_m: float = _field(0.15, "observed depth nearer than the rendered by more than this disagrees "
                                    "(metres)", **_POSITIVE)
@@ -375,8 +375,10 @@ class DynamicsConfig(_Section):
     depth_weight: float = _field(1.0, "evidence: weight of the in-front-of-map share's vote", range=(0, None))
     flows_weight: float = _field(0.5, "evidence: weight of the loss flows' vote (2 P(dynamic) - 1)", range=(0, None))
     free_space_gap: int = _field(
-        10, "evidence: the depth vote compares each object with the frame this many frames back (its share of "
-        "pixels where that frame saw through them, slam/free_space.py); 0 = against the map's depth", range=(0, None)
+        10, "the depth evidence compares each object with the frame this many frames back: its share of pixels "
+        "where that frame saw through it, or saw it nearer (slam/free_space.py), stands in for its share in front "
+        "of the map wherever that frame saw there; 0 = the map's depth only",
+        range=(0, None)
     )
     free_space_even: float = _field(0.15, "evidence: the free-space share that votes neither way", range=(0, 1),
                                     closed=_OPEN)

@@ -57,12 +57,24 @@ def test_a_box_that_stayed_lands_on_itself_one_that_moved_on_free_space():
     assert m[0] < 0.02
 
 
-def test_moving_away_behind_its_old_place_is_not_counted_and_no_view_is_no_evidence():
+def test_moving_away_counts_only_behind_itself_and_no_view_is_no_evidence():
+    """Landing behind what the earlier frame measured is what occlusion does to a static
+    object, unless that frame saw the object itself there: then it moved away."""
     T = pose(0.0, 0.0)
-    ref_depth, _ = render_depth(T, box_x=0.0)
+    ref_depth, ref_ids = render_depth(T, box_x=0.0)
     depth, ids = render_depth(T, box_x=0.0)
-    behind = np.where(ids == 7, depth + 0.5, depth)      # the box stepped back 0.5 m: occlusion-like
+    behind = np.where(ids == 7, depth + 0.5, depth)      # the box stepped back 0.5 m
+    # Without the earlier frame's ids it cannot be told from occlusion: not counted.
     assert free_space_conflicts(behind, ids, T, ref_depth, T, K, [7], 0.15)[7] == 0.0
+    # The earlier frame saw the box there: every pixel of it is behind itself.
+    assert free_space_conflicts(behind, ids, T, ref_depth, T, K, [7], 0.15, ids_ref=ref_ids)[7] == 1.0
+    # The box stayed, and the earlier frame saw a passer-by (id 9) 1 m in front of it over its
+    # left half: landing behind someone else is occlusion, and the rest lands on itself.
+    occluded_depth, occluded_ids = ref_depth.copy(), ref_ids.copy()
+    left = (ref_ids == 7) & (np.arange(K.width)[None, :] < K.cx)
+    occluded_depth[left] -= 1.0
+    occluded_ids[left] = 9
+    assert free_space_conflicts(depth, ids, T, occluded_depth, T, K, [7], 0.15, ids_ref=occluded_ids)[7] == 0.0
     far = pose(0.0, 90.0)                               # the earlier frame looked elsewhere
     out = free_space_conflicts(depth, ids, far, ref_depth, T, K, [7, 3], 0.15)
     assert math.isnan(out[7]) and math.isnan(out[3])    # and an id not in the frame: NaN

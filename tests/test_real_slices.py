@@ -111,3 +111,33 @@ def test_people_walking_across_the_first_frame_never_steer_tracking(tmp_path):
     first = {o["id"] for o in decisions[0]["objects"] if o["class"] == "person"}
     assert len(first) >= 2 and all(o["excluded"] for o in decisions[0]["objects"])
     assert m["trajectory"]["ate_rmse_cm"] < 2.2, m["trajectory"]
+
+
+@pytest.mark.skipif(not CROWD_420.is_dir(), reason=f"the BONN crowd 420-569 slice is not at {CROWD_420} (../shared is absent)")
+@pytest.mark.skipif(not MODEL.is_file(), reason=f"the shared YOLOv8n-seg model is not at {MODEL} (../shared is absent)")
+@pytest.mark.skipif(_litert_missing() is not None, reason=_litert_missing() or "")
+def test_a_person_back_in_use_who_walks_on_is_excluded_again(tmp_path):
+    """At the default config. In crowd 420-569 a person excluded from the first frame is
+    judged static again around frame 20 and walks on at 0.6-0.85 m/s. In use, it is seeded
+    into the map at each keyframe, so the map follows it and hardly any of its pixels stand
+    in front of the map; the frame ten frames back saw the wall where it now walks.
+    Measured when written, frames 20-39: 57 of 59 moving (frame, person) pairs excluded
+    (37 of 59 with the map's test alone); furniture 4 of 48 pairs excluded over the 40
+    frames. Labels: the ground truth's motion of each mask."""
+    out = tmp_path / "crowd420"
+    assert main(["run", "--path", str(CROWD_420), "--seg-model", str(MODEL), "--frames", "40", "--quiet",
+                 "--out", str(out)]) == 0
+    m = _metrics(out)
+    labels_of = {labels["frame"]: labels["objects"] for labels in m["motion_labels"]["per_frame"]}
+    decisions = [json.loads(line) for line in (out / "decisions.jsonl").read_text().splitlines()]
+    moving, excluded, furniture, furniture_excluded = 0, 0, 0, 0
+    for row in decisions:
+        out_now = {o["id"] for o in row["objects"] if o["excluded"]}
+        for o in labels_of.get(row["frame"], []):
+            if o["class"] == "person" and o["label"] == "moving" and row["frame"] >= 20:
+                moving, excluded = moving + 1, excluded + (o["id"] in out_now)
+            elif o["why"] == "furniture":
+                furniture, furniture_excluded = furniture + 1, furniture_excluded + (o["id"] in out_now)
+    assert moving >= 40, moving
+    assert excluded >= 0.9 * moving, f"{excluded} of {moving} moving (frame, person) pairs excluded from frame 20"
+    assert furniture >= 30 and furniture_excluded <= 0.2 * furniture, (furniture_excluded, furniture)

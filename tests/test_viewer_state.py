@@ -263,11 +263,11 @@ def test_decisions_table_plot_and_status_content():
     history.ingest([(0.0, run_started(10)), (0.1, frame_event(0, objects=objs))])
     rec = history.frames[0]
     table = decisions_markdown(rec)
-    assert "| 1 | person | 0.9995 | 62 % | dynamic (flows+depth) | — / — | — | excluded (dynamic) | 3 |" in table
-    assert "| 2 | chair | 0.2500 | 3 % | static | — / — | — | in use | — |" in table
-    assert "| 3 | box | — | — | unknown | — / — | — | in use | — |" in table
+    assert "| 1 | person | 0.9995 | 62 % | — | dynamic (flows+depth) | — / — | — | excluded (dynamic) | 3 |" in table
+    assert "| 2 | chair | 0.2500 | 3 % | — | static | — / — | — | in use | — |" in table
+    assert "| 3 | box | — | — | — | unknown | — / — | — | in use | — |" in table
     # dynamic from the depth evidence alone, whatever the GMM said
-    assert "| 4 | person | 0.1000 | 90 % | dynamic (depth) | — / — | — | excluded (dynamic) | 3 |" in table
+    assert "| 4 | person | 0.1000 | 90 % | — | dynamic (depth) | — / — | — | excluded (dynamic) | 3 |" in table
     # The accumulated evidence: this frame's votes, P(moving) so far and the state it gives.
     accumulated = [ObjectDecision(5, "person", 0.2, False, True, 0, 2, [0.0] * 4, 0.05, "", state="undecided",
                                   p_moving=0.3775, llr_depth=-0.8333, llr_flows=float("nan"), evidence_frames=1),
@@ -276,17 +276,19 @@ def test_decisions_table_plot_and_status_content():
     later = RunHistory()
     later.ingest([(0.0, run_started(10)), (0.1, frame_event(0, objects=objs + accumulated))])
     table = decisions_markdown(later.frames[0])
-    assert "| 5 | person | 0.2000 | 5 % | static | -0.83 / — | 0.3775 | excluded (undecided) | 2 |" in table
-    assert "| 6 | chair | 0.9000 | 0 % | dynamic (flows) | -1.00 / +0.40 | 0.0912 | in use | — |" in table
+    assert "| 5 | person | 0.2000 | 5 % | — | static | -0.83 / — | 0.3775 | excluded (undecided) | 2 |" in table
+    assert "| 6 | chair | 0.9000 | 0 % | — | dynamic (flows) | -1.00 / +0.40 | 0.0912 | in use | — |" in table
     assert decision_rgb(later.frames[0].objects[4]) == decision_rgb(later.frames[0].objects[2])  # undecided
-    # The lifecycle table's rows as the SLAM core writes them: excluded ones carry state "dynamic".
-    lifecycle = [ObjectDecision(7, "person", 0.97, True, True, 0, 3, [0.0] * 4, 0.4, "flows", state="dynamic"),
+    # The lifecycle table's rows as the SLAM core writes them: excluded ones carry state "dynamic";
+    # the share in the free space of the frame free_space_gap back beside the map's.
+    lifecycle = [ObjectDecision(7, "person", 0.97, True, True, 0, 3, [0.0] * 4, 0.04, "depth", state="dynamic",
+                                free_space=0.85),
                  ObjectDecision(8, "chair", 0.02, False, False, 4, 0, [0.0] * 4, 0.0, "", state="static")]
     third = RunHistory()
     third.ingest([(0.0, run_started(10)), (0.1, frame_event(0, objects=lifecycle))])
     table = decisions_markdown(third.frames[0])
-    assert "| 7 | person | 0.9700 | 40 % | dynamic (flows) | — / — | — | excluded (dynamic) | 3 |" in table
-    assert "| 8 | chair | 0.0200 | 0 % | static | — / — | — | in use | — |" in table
+    assert "| 7 | person | 0.9700 | 4 % | 85 % | dynamic (depth) | — / — | — | excluded (dynamic) | 3 |" in table
+    assert "| 8 | chair | 0.0200 | 0 % | — | static | — / — | — | in use | — |" in table
     data, series = loss_flow_plot(rec)
     assert len(data) == len(series) == 5       # x, background, person, chair, person 4 (the box has no flow)
     np.testing.assert_array_equal(data[0], [1, 2, 3, 4])

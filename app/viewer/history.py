@@ -136,20 +136,21 @@ class ObjectRecord:
     p_moving: float = float("nan")   # accumulated P(moving)
     llr_depth: float = float("nan")  # this frame's depth vote (NaN: none)
     llr_flows: float = float("nan")  # this frame's loss-flow vote (NaN: none)
+    free_space: float = float("nan")  # share of its pixels where the frame free_space_gap back saw through (NaN: none)
 
     @classmethod
     def from_decision(cls, d: ObjectDecision) -> ObjectRecord:
         return cls(int(d.id), str(d.class_name), float(d.p_dynamic), bool(d.dynamic_now), bool(d.excluded),
                    int(d.static_streak), int(d.frames_until_return), np.asarray(d.loss_flow, np.float32),
                    float(d.depth_conflict), str(d.dynamic_by), str(d.state), float(d.p_moving),
-                   float(d.llr_depth), float(d.llr_flows))
+                   float(d.llr_depth), float(d.llr_flows), float(d.free_space))
 
     @property
     def decision(self) -> str:
         """This frame's decision in words."""
         if self.dynamic_now:
             return f"dynamic ({self.dynamic_by})" if self.dynamic_by else "dynamic"
-        if not math.isfinite(self.p_dynamic) and not math.isfinite(self.depth_conflict):
+        if not any(math.isfinite(v) for v in (self.p_dynamic, self.depth_conflict, self.free_space)):
             return "unknown"
         return "static"
 

@@ -35,9 +35,7 @@ def decision_rgb(obj: ObjectRecord) -> tuple[int, int, int]:
         return _EXCLUDED
     if obj.dynamic_now:
         return _DYNAMIC
-    if not math.isfinite(obj.p_dynamic) and not math.isfinite(obj.depth_conflict):
-        return _UNKNOWN
-    return _STATIC
+    return _UNKNOWN if obj.decision == "unknown" else _STATIC
 
 
 def object_stroke(object_id: int) -> str:
@@ -72,25 +70,30 @@ def _p(value: float) -> str:
     return "—" if not math.isfinite(value) else f"{value:.4f}"
 
 
+def _share(value: float) -> str:
+    return "—" if not math.isfinite(value) else f"{100 * value:.0f} %"
+
+
 def _vote(value: float) -> str:
     return "—" if not math.isfinite(value) else f"{value:+.2f}"
 
 
 def decisions_markdown(rec: FrameRecord | None) -> str:
-    """The decisions table of one frame (id, class, P(dynamic), decision, lifecycle state,
-    frames until return)."""
+    """The decisions table of one frame (id, class, P(dynamic), its pixels in front of the
+    map and in the free space of the frame ``free_space_gap`` back, decision, votes, lifecycle
+    state, frames until return)."""
     if rec is None:
         return "_no frame processed yet_"
     head = (f"**frame {rec.frame}** · θ = {rec.theta:g} · λ = {rec.lambda_a:.3f}"
             + (" · keyframe" if rec.keyframe else ""))
     if not rec.objects:
         return head + "\n\n_no objects in this frame_"
-    rows = ["| id | class | P(dyn) | in front of map | decision | votes: depth / flows | P(moving) so far "
-            "| state | back in |", "|---:|---|---:|---:|---|---|---:|---|---:|"]
+    rows = ["| id | class | P(dyn) | in front of map | in free space | decision | votes: depth / flows "
+            "| P(moving) so far | state | back in |", "|---:|---|---:|---:|---:|---|---|---:|---|---:|"]
     for o in rec.objects:
         back = str(o.frames_until_return) if o.excluded else "—"
-        off = "—" if not math.isfinite(o.depth_conflict) else f"{100 * o.depth_conflict:.0f} %"
-        rows.append(f"| {o.id} | {o.class_name} | {_p(o.p_dynamic)} | {off} | {o.decision} | "
+        off, free = (_share(o.depth_conflict), _share(o.free_space))
+        rows.append(f"| {o.id} | {o.class_name} | {_p(o.p_dynamic)} | {off} | {free} | {o.decision} | "
                     f"{_vote(o.llr_depth)} / {_vote(o.llr_flows)} | {_p(o.p_moving)} | {o.state} | {back} |")
     changed = f"\n\nchanged from this frame: `{'`, `'.join(rec.params_changed)}`" if rec.params_changed else ""
     return head + "\n\n" + "\n".join(rows) + changed

@@ -4,14 +4,17 @@ Each pixel of an object, back-projected with the current pose and projected into
 frame (its pose and observed depth), lands where that frame measured a surface. A static
 object lands on itself (or behind something that hid it then). An object that moved now
 stands where the earlier frame saw *through*, to a surface further away: free space then,
-occupied now. The share of an object's pixels that land more than ``margin_m`` in front of
-what the earlier frame measured is its free-space conflict.
+occupied now. Where the earlier frame saw the same object (its id image says so), a static
+object lands on its own surface, so landing behind it means the object moved away. The
+share of an object's pixels that land more than ``margin_m`` in front of what the earlier
+frame measured, or that far behind where it measured the same object, is its free-space
+conflict.
 
-It is one-sided for the same reason as the map's (:func:`gassidy_core.slam.dynamics.depth_conflicts`):
-landing behind a measured surface is what occlusion does to a static object. Unlike the
-map's, it does not depend on what the map has made of the object: an object in use is
-seeded into the map at every keyframe, and if it moves slowly mapping follows it, so the
-map agrees with it; the earlier frame's raw depth does not.
+Landing behind a surface of something else is what occlusion does to a static object, so
+it counts for nothing (as the map's test, :func:`gassidy_core.slam.dynamics.depth_conflicts`).
+Unlike the map's, the test does not depend on what the map has made of the object: an
+object in use is seeded into the map at every keyframe, and if it moves slowly mapping
+follows it, so the map agrees with it; the earlier frame's raw depth does not.
 """
 from __future__ import annotations
 
@@ -26,14 +29,17 @@ __all__ = ["free_space_conflicts"]
 
 def free_space_conflicts(depth_now: np.ndarray, ids_now: np.ndarray, T_now_w2c: np.ndarray,
                          depth_ref: np.ndarray, T_ref_w2c: np.ndarray, intrinsics: Intrinsics,
-                         object_ids: Iterable[int], margin_m: float, min_pixels: int = 20) -> dict[int, float]:
+                         object_ids: Iterable[int], margin_m: float, min_pixels: int = 20,
+                         ids_ref: np.ndarray | None = None) -> dict[int, float]:
     """Per id in ``object_ids``: the share of its pixels with valid depth that, seen from the
     reference frame, lie more than ``margin_m`` in front of the depth it measured there,
     among those that land inside the reference image on a valid depth. NaN when fewer than
     ``min_pixels`` land so (the reference frame did not see there: no evidence).
 
     ``depth_now`` / ``ids_now`` [H, W] (metres, 0 = invalid; ids), ``depth_ref`` [H, W] at
-    the same ``intrinsics``; poses world-to-camera [4, 4]. Id 0 (the background) may be
+    the same ``intrinsics``; poses world-to-camera [4, 4]. ``ids_ref`` [H, W]: the reference
+    frame's ids; with it, a pixel that lands more than ``margin_m`` behind a reference pixel
+    of its own id counts too (the object moved away). Id 0 (the background) may be
     asked for too: its share is the frame's noise level (pose error, depth edges)."""
     d = np.asarray(depth_now, dtype=np.float64)
     ids = np.asarray(ids_now)
@@ -60,6 +66,10 @@ def free_space_conflicts(depth_now: np.ndarray, ids_now: np.ndarray, T_now_w2c: 
     usable = inside & (measured > 0)
     violated = usable & (zr < measured - margin_m)
     pix_ids = ids[v, u]
+    if ids_ref is not None:
+        same = np.zeros_like(usable)
+        same[inside] = np.asarray(ids_ref)[vr[inside], ur[inside]] == pix_ids[inside]
+        violated |= usable & same & (zr > measured + margin_m)
     for oid in wanted:
         mine = pix_ids == oid
         n = int(np.count_nonzero(usable & mine))

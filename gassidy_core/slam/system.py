@@ -72,6 +72,20 @@ def _within_motion_cap(step: torch.Tensor, frames: int = 1) -> bool:
         and float(xi[3:].norm()) <= CV_MAX_STEP_RAD * frames
 
 
+def depth_evidence(in_front: dict[int, float], free_space: dict[int, float]) -> dict[int, float]:
+    """Per object: its free-space share (against the frame ``free_space_gap`` back) where
+    that frame saw there, else its share in front of the map (NaN when neither speaks).
+
+    The map's test depends on what the map holds: an object in use is seeded into it at
+    every keyframe, so the map follows a person who walks on (BONN crowd 420-569: in use
+    for 31 frames at 0.6-0.85 m/s, 1-29 % in front), and a chair revealed where an
+    excluded person's Gaussians were pruned stands in front of the wall behind it. The
+    earlier frame's raw depth holds neither."""
+    out = dict(in_front)
+    out.update({oid: share for oid, share in free_space.items() if math.isfinite(share)})
+    return out
+
+
 def keyframe_visible_uids(gmap: GaussianMap, visible: torch.Tensor, excluded: set[int]) -> torch.Tensor:
     """The uids of the Gaussians a view touched (``visible`` bool [N]) that count for the
     keyframe co-visibility: the map proper, not excluded objects' probation Gaussians.
@@ -208,8 +222,9 @@ class SlamSystem:
         self._frames_lost = 0
         self._flows_streak: dict[int, int] = {}  # per object: its frames in a row the flows called dynamic
         self._excluded_at_keyframe: dict[int, int] = {}  # per object: keyframe count when it was last excluded
-        # The last frames' depth at tracking resolution and their poses (free-space evidence).
-        self._depth_history: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(1, cfg.dynamics.free_space_gap))
+        # The last frames' depth and ids at tracking resolution and their poses (free-space evidence).
+        self._depth_history: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(
+            maxlen=max(1, cfg.dynamics.free_space_gap))
 
     def apply_config(self, cfg: GassidyConfig) -> None:
         """Use ``cfg`` from the next frame on (theta, lambda range, iteration counts...)."""
@@ -382,7 +397,7 @@ class SlamSystem:
 
     @property
     def _wants_free_space(self) -> bool:
-        return self.cfg.slam.dynamic and self.accumulates_evidence and self.cfg.dynamics.free_space_gap > 0
+        return self.cfg.slam.dynamic and self.cfg.dynamics.free_space_gap > 0
 
     def _free_space_shares(self, id_image: np.ndarray, level, T_w2c: torch.Tensor,
                            present: list[int]) -> dict[int, float]:
@@ -392,12 +407,12 @@ class SlamSystem:
         gap = self.cfg.dynamics.free_space_gap
         if not self._wants_free_space or len(self._depth_history) < gap or not present:
             return {}
-        depth_ref, T_ref = self._depth_history[-gap]
+        depth_ref, T_ref, ids_ref = self._depth_history[-gap]
         if depth_ref.shape != tuple(level.depth_m.shape):
             return {}
         ids = resize_ids(id_image, level.depth_m.shape[1], level.depth_m.shape[0])
         return free_space_conflicts(level.depth_m.numpy(), ids, T_w2c.to(torch.float64).numpy(), depth_ref, T_ref,
-                                    level.intrinsics, present, self.cfg.dynamics.depth_margin_m)
+                                    level.intrinsics, present, self.cfg.dynamics.depth_margin_m, ids_ref=ids_ref)
 
     def _frame_votes(self, present: list[int], decision: GmmDecision | None, conflicts: dict[int, float],
                      free_space: dict[int, float] | None = None) -> dict[int, tuple[float, float]]:
@@ -636,8 +651,10 @@ class SlamSystem:
         else:
             for oid in present:
                 self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
-            w.dynamic_by = combine_evidence(flows_dynamic, w.conflicts, d.evidence, d.depth_conflict,
-                                            self._flows_streak, self._flows_frames_needed(present, excluded_before))
+            w.free = self._free_space_shares(w.id_image, pyramid[0], coarse.T_w2c, present)
+            w.dynamic_by = combine_evidence(flows_dynamic, depth_evidence(w.conflicts, w.free), d.evidence,
+                                            d.depth_conflict, self._flows_streak,
+                                            self._flows_frames_needed(present, excluded_before))
             dyn_now = set(w.dynamic_by)
             w.excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
         for oid in w.excluded - excluded_before:
@@ -687,7 +704,8 @@ class SlamSystem:
         self._pose_slot[w.frame.index] = len(self.poses_c2w)
         self.poses_c2w.append(pose_c2w)
         if self._wants_free_space and w.fine_level is not None and not w.lost:
-            self._depth_history.append((w.fine_level.depth_m.numpy(), w.T.numpy()))
+            h, wd = w.fine_level.depth_m.shape
+            self._depth_history.append((w.fine_level.depth_m.numpy(), w.T.numpy(), resize_ids(w.id_image, wd, h)))
         self.timestamps.append(w.frame.timestamp)
         return pose_c2w
 
