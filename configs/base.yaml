@@ -26,8 +26,9 @@ tracking:
                          # (a predicted step above 10 cm / 10 deg is a failure, not a velocity)
   exposure: true         # optimise a per-frame affine exposure correction (auto exposure), as MonoGS
   resolution_scale: 0.5  # (0, 1]; tracking renders at this fraction of the processing resolution
-  depth_outlier_factor: 10.0  # >= 0; background pixels whose depth the map contradicts by more than this many
-                         # times the frame's median disagreement lose their depth term (SplaTAM's 10; 0 = none)
+  depth_outlier_factor: 0.0  # >= 0; background pixels whose depth the map contradicts by more than this many
+                         # times the frame's median disagreement lose their depth term (SplaTAM uses 10; 0 = none,
+                         # the default: 10 cost fr1/rpy's static PSNR 3 dB, docs/experiments.md)
   pyramid_levels: 1      # >= 1; tracking pyramid levels, each half the size of the one above: the coarse
                          # phase (the loss flows) runs on the coarsest, the fine phase on the finest
 

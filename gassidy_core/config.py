@@ -326,7 +326,7 @@ class TrackingConfig(_Section):
         0.5, "tracking renders at this fraction of the processing resolution", range=(0, 1), closed=_LEFT_OPEN
     )
     depth_outlier_factor: float = _field(
-        10.0, "background pixels whose depth the map contradicts by more than this many times the frame's median "
+        0.0, "background pixels whose depth the map contradicts by more than this many times the frame's median "
         "disagreement lose their depth term in tracking (0 = none)", range=(0, None))
     pyramid_levels: int = _field(
         1, "tracking image pyramid levels, each half the size of the one above: the coarse phase (the loss flows) "

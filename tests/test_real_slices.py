@@ -121,7 +121,7 @@ def test_a_person_back_in_use_who_walks_on_is_excluded_again(tmp_path):
     judged static again around frame 20 and walks on at 0.6-0.85 m/s. In use, it is seeded
     into the map at each keyframe, so the map follows it and hardly any of its pixels stand
     in front of the map; the frame ten frames back saw the wall where it now walks.
-    Measured when written, frames 20-39: 57 of 59 moving (frame, person) pairs excluded
+    Measured when written, frames 20-39: 58 of 59 moving (frame, person) pairs excluded
     (37 of 59 with the map's test alone); furniture 4 of 48 pairs excluded over the 40
     frames. Labels: the ground truth's motion of each mask."""
     out = tmp_path / "crowd420"

@@ -412,7 +412,10 @@ class SlamSystem:
             return {}
         ids = resize_ids(id_image, level.depth_m.shape[1], level.depth_m.shape[0])
         return free_space_conflicts(level.depth_m.numpy(), ids, T_w2c.to(torch.float64).numpy(), depth_ref, T_ref,
-                                    level.intrinsics, present, self.cfg.dynamics.depth_margin_m, ids_ref=ids_ref)
+                                    level.intrinsics, present, self.cfg.dynamics.depth_margin_m,
+                                    # The evidence filter's vote stays one-sided: its even point
+                                    # (free_space_even) was set on that share.
+                                    ids_ref=None if self.accumulates_evidence else ids_ref)
 
     def _frame_votes(self, present: list[int], decision: GmmDecision | None, conflicts: dict[int, float],
                      free_space: dict[int, float] | None = None) -> dict[int, tuple[float, float]]:
