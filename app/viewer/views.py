@@ -92,8 +92,8 @@ def decisions_markdown(rec: FrameRecord | None) -> str:
             "| P(moving) so far | state | back in |", "|---:|---|---:|---:|---:|---|---|---:|---|---:|"]
     for o in rec.objects:
         back = str(o.frames_until_return) if o.excluded else "—"
-        off, free = (_share(o.depth_conflict), _share(o.free_space))
-        rows.append(f"| {o.id} | {o.class_name} | {_p(o.p_dynamic)} | {off} | {free} | {o.decision} | "
+        rows.append(f"| {o.id} | {o.class_name} | {_p(o.p_dynamic)} | {_share(o.depth_conflict)} | "
+                    f"{_share(o.free_space)} | {o.decision} | "
                     f"{_vote(o.llr_depth)} / {_vote(o.llr_flows)} | {_p(o.p_moving)} | {o.state} | {back} |")
     changed = f"\n\nchanged from this frame: `{'`, `'.join(rec.params_changed)}`" if rec.params_changed else ""
     return head + "\n\n" + "\n".join(rows) + changed

@@ -644,8 +644,9 @@ class SlamSystem:
         if dynamic and present and coarse.last_render is not None:
             # Logged in both readings; part of the decision only with evidence = flows_and_depth.
             w.conflicts = self._depth_conflicts(coarse.last_render, pyramid[-1], present)
+        # Against the frame free_space_gap back; {} without one (or with no objects).
+        w.free = self._free_space_shares(w.id_image, pyramid[0], coarse.T_w2c, present)
         if self.accumulates_evidence:
-            w.free = self._free_space_shares(w.id_image, pyramid[0], coarse.T_w2c, present)
             votes = self._frame_votes(present, w.decision, w.conflicts, w.free)
             w.dynamic_by = {oid: by for oid, (by, total) in self._vote_reasons(votes).items() if total > 0}
             w.excluded = self.evidence.update(frame.index, present, votes) if dynamic else set()
@@ -654,7 +655,6 @@ class SlamSystem:
         else:
             for oid in present:
                 self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
-            w.free = self._free_space_shares(w.id_image, pyramid[0], coarse.T_w2c, present)
             w.dynamic_by = combine_evidence(flows_dynamic, depth_evidence(w.conflicts, w.free), d.evidence,
                                             d.depth_conflict, self._flows_streak,
                                             self._flows_frames_needed(present, excluded_before))
