@@ -78,3 +78,28 @@ def test_moving_away_counts_only_behind_itself_and_no_view_is_no_evidence():
     far = pose(0.0, 90.0)                               # the earlier frame looked elsewhere
     out = free_space_conflicts(depth, ids, far, ref_depth, T, K, [7, 3], 0.15)
     assert math.isnan(out[7]) and math.isnan(out[3])    # and an id not in the frame: NaN
+
+
+def test_a_pose_a_pixel_off_puts_a_static_edge_in_free_space_unless_the_landing_may_be_off():
+    """With the current pose wrong by about 1.5 px of turn, the static box's edge lands on
+    the wall behind it in the earlier view; a tolerance of 2 px (the nearest depth within
+    it decides) takes that away and leaves a box that moved 45 cm well above the margin."""
+    T_ref, T_now = pose(0.0, 0.0), pose(0.08, 2.0)
+    T_believed = pose(0.08, 2.0 + math.degrees(1.5 / K.fx))    # 1.5 px of yaw off
+    ref_depth, ref_ids = render_depth(T_ref, box_x=0.0)
+    stayed, ids_stayed = render_depth(T_now, box_x=0.0)
+    moved, ids_moved = render_depth(T_now, box_x=0.45)
+    exact = free_space_conflicts(stayed, ids_stayed, T_believed, ref_depth, T_ref, K, [7], 0.15, ids_ref=ref_ids)
+    tolerant = free_space_conflicts(stayed, ids_stayed, T_believed, ref_depth, T_ref, K, [7], 0.15,
+                                    ids_ref=ref_ids, tolerance_px=2)
+    assert exact[7] > 0.03, exact                  # one edge column or so of the 24-px box
+    assert tolerant[7] == 0.0, tolerant
+    m = free_space_conflicts(moved, ids_moved, T_believed, ref_depth, T_ref, K, [7], 0.15, ids_ref=ref_ids,
+                             tolerance_px=2)
+    assert m[7] > 0.5, m
+    # The receding test takes the farthest depth within reach: a box that stepped back 0.5 m
+    # still counts everywhere but at its rim, where the wall is within reach.
+    back = np.where(ids_stayed == 7, stayed + 0.5, stayed)
+    r = free_space_conflicts(back, ids_stayed, T_now, ref_depth, T_ref, K, [7], 0.15, ids_ref=ref_ids,
+                             tolerance_px=2)
+    assert 0.5 < r[7] < 1.0, r

@@ -30,7 +30,7 @@ __all__ = ["free_space_conflicts"]
 def free_space_conflicts(depth_now: np.ndarray, ids_now: np.ndarray, T_now_w2c: np.ndarray,
                          depth_ref: np.ndarray, T_ref_w2c: np.ndarray, intrinsics: Intrinsics,
                          object_ids: Iterable[int], margin_m: float, min_pixels: int = 20,
-                         ids_ref: np.ndarray | None = None) -> dict[int, float]:
+                         ids_ref: np.ndarray | None = None, tolerance_px: int = 0) -> dict[int, float]:
     """Per id in ``object_ids``: the share of its pixels with valid depth that, seen from the
     reference frame, lie more than ``margin_m`` in front of the depth it measured there,
     among those that land inside the reference image on a valid depth. NaN when fewer than
@@ -40,7 +40,13 @@ def free_space_conflicts(depth_now: np.ndarray, ids_now: np.ndarray, T_now_w2c: 
     the same ``intrinsics``; poses world-to-camera [4, 4]. ``ids_ref`` [H, W]: the reference
     frame's ids; with it, a pixel that lands more than ``margin_m`` behind a reference pixel
     of its own id counts too (the object moved away). Id 0 (the background) may be
-    asked for too: its share is the frame's noise level (pose error, depth edges)."""
+    asked for too: its share is the frame's noise level (pose error, depth edges).
+
+    ``tolerance_px``: how far (pixels, a disc) the landing point may be off, for the pose
+    error: a pixel is in free space only if the reference frame saw beyond it everywhere
+    within that distance (the nearest valid depth there), and behind its own object only if
+    it lies beyond the farthest depth there. Near a depth edge a pose a pixel off lands an
+    object's edge on the surface behind it; with the tolerance it does not count."""
     d = np.asarray(depth_now, dtype=np.float64)
     ids = np.asarray(ids_now)
     ref = np.asarray(depth_ref, dtype=np.float64)
@@ -64,15 +70,34 @@ def free_space_conflicts(depth_now: np.ndarray, ids_now: np.ndarray, T_now_w2c: 
     measured = np.zeros_like(zr)
     measured[inside] = ref[vr[inside], ur[inside]]
     usable = inside & (measured > 0)
-    violated = usable & (zr < measured - margin_m)
+    nearest, farthest = _window_extremes(ref, tolerance_px)
+    at = (vr[usable], ur[usable])
+    violated = np.zeros_like(usable)
+    violated[usable] = zr[usable] < nearest[at] - margin_m
     pix_ids = ids[v, u]
     if ids_ref is not None:
         same = np.zeros_like(usable)
-        same[inside] = np.asarray(ids_ref)[vr[inside], ur[inside]] == pix_ids[inside]
-        violated |= usable & same & (zr > measured + margin_m)
+        same[usable] = np.asarray(ids_ref)[at] == pix_ids[usable]
+        violated[usable] |= same[usable] & (zr[usable] > farthest[at] + margin_m)
     for oid in wanted:
         mine = pix_ids == oid
         n = int(np.count_nonzero(usable & mine))
         if n >= min_pixels:
             out[oid] = float(np.count_nonzero(violated & mine)) / n
     return out
+
+
+def _window_extremes(depth: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest and the farthest valid depth (> 0) within ``radius`` pixels (a disc) of
+    each pixel; the depth itself at radius 0. Where no valid depth is in reach: +inf and 0,
+    so that neither test fires."""
+    if radius <= 0:
+        return depth, depth
+    import cv2
+
+    offsets = np.arange(-radius, radius + 1)
+    disk = (offsets[:, None] ** 2 + offsets[None, :] ** 2 <= radius ** 2).astype(np.uint8)
+    valid = depth > 0
+    nearest = cv2.erode(np.where(valid, depth, np.inf).astype(np.float32), disk, borderType=cv2.BORDER_REPLICATE)
+    farthest = cv2.dilate(np.where(valid, depth, 0.0).astype(np.float32), disk, borderType=cv2.BORDER_REPLICATE)
+    return nearest.astype(np.float64), farthest.astype(np.float64)
