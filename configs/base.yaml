@@ -57,6 +57,9 @@ dynamics:
                          # (slam/free_space.py), stands in for the map's wherever that frame saw there;
                          # 0 = the map's depth only
   free_space_even: 0.15  # (0, 1); evidence: the free-space share that votes neither way
+  free_space_tolerance: 0.0125  # [0, 0.1]; how far (share of the frame width; 2 px at 160x120) a pixel's landing in
+                         # that frame may be off for the pose error: in free space only if it saw beyond it
+                         # everywhere within reach (its nearest depth there), behind itself only beyond the farthest
   seed: 0                # GMM random seed
 
 keyframes:

@@ -382,6 +382,9 @@ class DynamicsConfig(_Section):
     )
     free_space_even: float = _field(0.15, "evidence: the free-space share that votes neither way", range=(0, 1),
                                     closed=_OPEN)
+    free_space_tolerance: float = _field(
+        0.0125, "how far, as a share of the frame width, a pixel's landing in the earlier frame may be off for the "
+        "pose error: it is in free space only if that frame saw beyond it everywhere within reach", range=(0, 0.1))
     seed: int = _field(0, "random seed of the GMM fit")
 
 

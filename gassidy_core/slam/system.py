@@ -410,12 +410,14 @@ class SlamSystem:
         depth_ref, T_ref, ids_ref = self._depth_history[-gap]
         if depth_ref.shape != tuple(level.depth_m.shape):
             return {}
-        ids = resize_ids(id_image, level.depth_m.shape[1], level.depth_m.shape[0])
+        width = level.depth_m.shape[1]
+        ids = resize_ids(id_image, width, level.depth_m.shape[0])
         return free_space_conflicts(level.depth_m.numpy(), ids, T_w2c.to(torch.float64).numpy(), depth_ref, T_ref,
                                     level.intrinsics, present, self.cfg.dynamics.depth_margin_m,
                                     # The evidence filter's vote stays one-sided: its even point
                                     # (free_space_even) was set on that share.
-                                    ids_ref=None if self.accumulates_evidence else ids_ref)
+                                    ids_ref=None if self.accumulates_evidence else ids_ref,
+                                    tolerance_px=int(round(self.cfg.dynamics.free_space_tolerance * width)))
 
     def _frame_votes(self, present: list[int], decision: GmmDecision | None, conflicts: dict[int, float],
                      free_space: dict[int, float] | None = None) -> dict[int, tuple[float, float]]:
