@@ -70,15 +70,14 @@ def free_space_conflicts(depth_now: np.ndarray, ids_now: np.ndarray, T_now_w2c: 
     measured = np.zeros_like(zr)
     measured[inside] = ref[vr[inside], ur[inside]]
     usable = inside & (measured > 0)
-    nearest, farthest = _window_extremes(ref, tolerance_px)
-    at = (vr[usable], ur[usable])
-    violated = np.zeros_like(usable)
-    violated[usable] = zr[usable] < nearest[at] - margin_m
+    at, z_at = (vr[usable], ur[usable]), zr[usable]
     pix_ids = ids[v, u]
+    conflict = z_at < _extreme_within(ref, tolerance_px, nearest=True)[at] - margin_m
     if ids_ref is not None:
-        same = np.zeros_like(usable)
-        same[usable] = np.asarray(ids_ref)[at] == pix_ids[usable]
-        violated[usable] |= same[usable] & (zr[usable] > farthest[at] + margin_m)
+        same = np.asarray(ids_ref)[at] == pix_ids[usable]
+        conflict |= same & (z_at > _extreme_within(ref, tolerance_px, nearest=False)[at] + margin_m)
+    violated = np.zeros_like(usable)
+    violated[usable] = conflict
     for oid in wanted:
         mine = pix_ids == oid
         n = int(np.count_nonzero(usable & mine))
@@ -87,17 +86,16 @@ def free_space_conflicts(depth_now: np.ndarray, ids_now: np.ndarray, T_now_w2c: 
     return out
 
 
-def _window_extremes(depth: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
-    """The nearest and the farthest valid depth (> 0) within ``radius`` pixels (a disc) of
-    each pixel; the depth itself at radius 0. Where no valid depth is in reach: +inf and 0,
-    so that neither test fires."""
+def _extreme_within(depth: np.ndarray, radius: int, nearest: bool) -> np.ndarray:
+    """The nearest (or the farthest) valid depth (> 0) within ``radius`` pixels (a disc) of
+    each pixel; the depth itself at radius 0. Where no valid depth is in reach: +inf for
+    the nearest, 0 for the farthest, so that neither test fires."""
     if radius <= 0:
-        return depth, depth
+        return depth
     import cv2
 
     offsets = np.arange(-radius, radius + 1)
     disk = (offsets[:, None] ** 2 + offsets[None, :] ** 2 <= radius ** 2).astype(np.uint8)
-    valid = depth > 0
-    nearest = cv2.erode(np.where(valid, depth, np.inf).astype(np.float32), disk, borderType=cv2.BORDER_REPLICATE)
-    farthest = cv2.dilate(np.where(valid, depth, 0.0).astype(np.float32), disk, borderType=cv2.BORDER_REPLICATE)
-    return nearest.astype(np.float64), farthest.astype(np.float64)
+    filled = np.where(depth > 0, depth, np.inf if nearest else 0.0).astype(np.float32)
+    extreme = (cv2.erode if nearest else cv2.dilate)(filled, disk, borderType=cv2.BORDER_REPLICATE)
+    return extreme.astype(np.float64)
