@@ -22,8 +22,10 @@ tracking:
   fine_lr_decay: 0.97    # (0, 1]; fine-phase learning rates shrink by this factor per iteration
   fine_lr_scale: 0.5     # > 0; fine-phase learning rates are the two above times this
   fine_warm_start: true   # fine phase: Adam goes on from the coarse phase's moments (a fresh Adam's first step is the full rate on every coordinate)
-  constant_velocity: true  # start from a constant-velocity prediction instead of the previous pose
-                         # (a predicted step above 10 cm / 10 deg is a failure, not a velocity)
+  motion_model: rotation  # where tracking starts: rotation (the last frame's rotation carried on about the
+                         # camera's centre, the centre held) | constant_velocity (the last frame's motion
+                         # repeated) | none (the previous pose); a last step above 10 cm / 10 deg is a
+                         # failure, not a velocity
   exposure: true         # optimise a per-frame affine exposure correction (auto exposure), as MonoGS
   resolution_scale: 0.5  # (0, 1]; tracking renders at this fraction of the processing resolution
   depth_outlier_factor: 0.0  # >= 0; background pixels whose depth the map contradicts by more than this many

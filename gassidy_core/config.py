@@ -317,9 +317,10 @@ class TrackingConfig(_Section):
         True, "fine phase: Adam continues from the coarse phase's moment estimates instead of starting afresh "
         "(a fresh Adam's first step is the full learning rate on every coordinate, away from the coarse pose)"
     )
-    constant_velocity: bool = _field(
-        True, "start from a constant-velocity prediction instead of the previous pose (a predicted step above "
-        "10 cm or 10 deg is taken as a tracking failure and not extrapolated)"
+    motion_model: Literal["rotation", "constant_velocity", "none"] = _field(
+        "rotation", "where tracking starts: rotation (the last frame's rotation carried on about the camera's "
+        "centre, the centre held), constant_velocity (the last frame's motion repeated) or none (the previous "
+        "pose); a last step above 10 cm or 10 deg is a tracking failure and is not extrapolated"
     )
     exposure: bool = _field(True, "optimise a per-frame affine exposure (brightness) correction, as MonoGS")
     resolution_scale: float = _field(

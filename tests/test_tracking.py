@@ -315,3 +315,26 @@ def test_tracking_without_the_depth_outliers_is_not_pulled_by_an_unmasked_mover(
     pulled, robust = error_cm(corrupted), error_cm(without_depth(corrupted, outliers))
     assert robust < 0.5, f"{robust:.2f} cm with the outliers left out"
     assert pulled > 2 * robust, f"{pulled:.2f} cm with them, {robust:.2f} cm without"
+
+
+def test_a_guess_that_leads_both_phases_astray_is_retried_from_the_previous_pose(monkeypatch):
+    """A start pose 9 cm and 9 deg off (within the per-frame cap, beyond the phases' reach,
+    as when a fast turn stops): neither phase lands on a pose the map explains better than
+    the last one. The frame must not be lost: a fine phase from the previous pose tracks it."""
+    import gassidy_core.slam.system as system_module
+
+    seq = generate_sequence("static", n_frames=8, width=W, height=H, seed=0)
+    cfg = load_config("synthetic", ["mapping.init_iters=60", "mapping.iters=10", "mapping.threaded=false"])
+    system = SlamSystem(cfg, seq.frames[0].intrinsics)
+    def error(ev, k):
+        gt = np.linalg.inv(seq.frames[0].gt_pose_c2w) @ seq.frames[k].gt_pose_c2w
+        return float(np.linalg.norm(ev.pose_c2w[:3, 3] - gt[:3, 3]))
+
+    before = max(error(system.process(f, []), k) for k, f in enumerate(seq.frames[:5]))
+    off = se3_exp(torch.tensor([0.09, 0.0, 0.0, 0.0, np.radians(9.0), 0.0], dtype=torch.float64))
+    good = system_module.predict_w2c
+    monkeypatch.setattr(system_module, "predict_w2c", lambda poses, model: off @ good(poses, model))
+    ev = system.process(seq.frames[5], [])
+    assert "retried_from_previous" in ev.flags and "tracking_rejected" not in ev.flags, ev.flags
+    assert error(ev, 5) < before + 0.005, (error(ev, 5), before)
+    assert "retry" in ev.timing_ms

@@ -30,7 +30,7 @@ __all__ = ["RunControl", "LIVE_KEYS", "config_changes"]
 LIVE_KEYS = frozenset({
     "dynamics.theta", "dynamics.aic_rule", "dynamics.static_frames_to_return",
     "loss.lambda_lo", "loss.lambda_up",
-    "tracking.coarse_iters", "tracking.fine_max_iters", "tracking.constant_velocity",
+    "tracking.coarse_iters", "tracking.fine_max_iters", "tracking.motion_model",
     "data.stride",
 })
 

@@ -48,7 +48,9 @@ FLAGS = (
     "segmenter_failed",   # the frame was processed with no objects
     "tracking_not_converged",  # the fine phase hit its iteration cap
     "fine_rejected",      # the fine phase's pose was implausible; the coarse phase's stands
-    "tracking_rejected",  # neither phase's pose was plausible; the previous pose stands (no keyframe)
+    "retried_from_previous",  # neither phase's pose from the guess was plausible; a fine phase from the
+                          # previous pose was, and stands
+    "tracking_rejected",  # no pose was plausible; the previous pose stands (no keyframe)
     "recovered",          # tracked again after one or more rejected frames
 )
 

@@ -29,7 +29,7 @@ from gassidy_core.camera import Intrinsics
 from gassidy_core.config import GassidyConfig
 from gassidy_core.data.frame import Frame
 from gassidy_core.gaussians import GaussianMap
-from gassidy_core.geometry import gaussian_covariances, nearest_rigid, se3_inverse, se3_log
+from gassidy_core.geometry import gaussian_covariances, nearest_rigid, se3_inverse
 from gassidy_core.render import RenderOutput, RenderSettings, render, render_map
 from gassidy_core.render.culling import ViewSubset
 from gassidy_core.segmentation.base import Instance
@@ -50,26 +50,17 @@ from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda
 from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
 from gassidy_core.slam.map_worker import MappingResult, MapWorker
+from gassidy_core.slam.motion_model import predict_w2c, within_motion_cap
 from gassidy_core.slam.threads import ThreadBudget, set_thread_team, thread_team, usable_cores
 from gassidy_core.slam.tracking import (PhaseResult, Tracker, TrackingFrame, depth_outliers, make_tracking_frame,
                                        resize_ids, tracking_pyramid, without_depth)
 
 log = logging.getLogger("gassidy.slam")
 
-CV_MAX_STEP_M = 0.1          # constant-velocity prediction only below this motion per frame
-CV_MAX_STEP_RAD = np.radians(10.0)
 ATE_EVERY = 10  # frames between running-ATE updates (an SVD over all poses so far)
 UNUSABLE_ID = -1     # id-image value of pixels no tracking loss may use (SlamSystem._mask_unusable)
 GHOST_ALPHA = 0.1    # rendered weight of excluded objects' Gaussians above which a pixel is a ghost
 UNCOVERED_ALPHA = 0.5  # rendered opacity below which the map does not cover a pixel
-
-
-def _within_motion_cap(step: torch.Tensor, frames: int = 1) -> bool:
-    """Is the relative motion ``step`` [4, 4] finite and within what a hand-held camera
-    does in ``frames`` frames (``CV_MAX_STEP_M``, ``CV_MAX_STEP_RAD`` each)?"""
-    xi = se3_log(step)
-    return bool(torch.isfinite(xi).all()) and float(xi[:3].norm()) <= CV_MAX_STEP_M * frames \
-        and float(xi[3:].norm()) <= CV_MAX_STEP_RAD * frames
 
 
 def depth_evidence(in_front: dict[int, float], free_space: dict[int, float]) -> dict[int, float]:
@@ -337,16 +328,8 @@ class SlamSystem:
             return render_map(self.gaussians, T_w2c, intrinsics or self.intrinsics, self.render_settings)
 
     def _initial_pose(self) -> torch.Tensor:
-        """World-to-camera start of tracking: the previous pose, or a constant-velocity guess."""
-        T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1]))
-        if self.cfg.tracking.constant_velocity and len(self.poses_c2w) >= 2:
-            T_prev2 = se3_inverse(torch.as_tensor(self.poses_c2w[-2]))
-            step = T_prev @ se3_inverse(T_prev2)
-            # A motion beyond what a hand-held camera does between frames is a tracking
-            # failure, not a velocity: extrapolating it would compound the error every frame.
-            if _within_motion_cap(step):
-                return step @ T_prev
-        return T_prev
+        """World-to-camera start of tracking (``tracking.motion_model``)."""
+        return predict_w2c(self.poses_c2w, self.cfg.tracking.motion_model)
 
     def _mask_unusable(self, id_image: np.ndarray, excluded: set[int], T_w2c: torch.Tensor,
                        depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -472,7 +455,7 @@ class SlamSystem:
     def _plausible_step(self, T: torch.Tensor, T_prev: torch.Tensor, tf, exposure: tuple[float, float]) -> bool:
         """Is ``T`` a believable pose after ``T_prev`` (the last tracked frame's): within the
         cap of motion per frame since then, and no worse explained by the map than ``T_prev``?"""
-        if not _within_motion_cap(T.to(torch.float64) @ se3_inverse(T_prev), 1 + self._frames_lost):
+        if not within_motion_cap(T.to(torch.float64) @ se3_inverse(T_prev), 1 + self._frames_lost):
             return False
         here = self.tracker.background_loss(self.gaussians, T, tf, exposure)
         before = self.tracker.background_loss(self.gaussians, T_prev, tf, exposure)
@@ -588,14 +571,9 @@ class SlamSystem:
         """Coarse phase (its loss flows are the evidence), the objects' decisions, fine phase,
         and the checks that the pose is believable."""
         cfg, frame = self.cfg, w.frame
-        # With objects to judge, the coarse phase starts from the previous pose, as the
-        # paper's: its loss flows are the evidence, and from a constant-velocity guess the
-        # background is already near its minimum, its flow flat, and an object's noise
-        # looks dynamic after normalisation (measured: a stopped synthetic box re-excluded
-        # in 5 of 14 frames); the guess is then offered to the fine phase. With none, the
-        # coarse phase starts from the guess (fr1/rpy: 2.46 against 5.11 cm at 72 frames).
-        T_guess = self._initial_pose()
-        T_init = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64)) if w.present else T_guess
+        # Both phases start from the motion model's guess (tracking.motion_model); the coarse
+        # phase's loss flows are the evidence, measured from wherever it starts.
+        T_init = self._initial_pose()
         excluded_before = self._excluded_now()
         ids_coarse, outliers = self._mask_unusable(w.id_image, excluded_before, T_init, w.depth)
         # The coarse phase runs on the pyramid's coarsest level, the fine phase on its finest
@@ -619,22 +597,27 @@ class SlamSystem:
         else:
             w.tf = pyramid[0]
         tf = without_depth(w.tf, outliers)
-        T_fine = coarse.T_w2c
-        if cfg.tracking.constant_velocity and not torch.equal(T_guess, T_init) and \
-                self.tracker.background_loss(self.gaussians, T_guess, tf, coarse.exposure) < \
-                self.tracker.background_loss(self.gaussians, coarse.T_w2c, tf, coarse.exposure):
-            T_fine = T_guess
         included = set(w.present) - w.excluded
-        fine = self.tracker.fine(self.gaussians, T_fine, tf, included, coarse.exposure, coarse)
+        fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, included, coarse.exposure, coarse)
         w.timing["fine"] = fine.time_ms
-        self._accept_pose(w, coarse, fine, tf)
+        w.last_render = fine.last_render or coarse.last_render
+        self._accept_pose(w, coarse, fine, tf, T_init, included)
         w.iters = (coarse.iterations, fine.iterations)
         if coarse.nonfinite or fine.nonfinite:
             w.flags.append("nonfinite_loss")
             log.warning("frame %d (%s): non-finite loss, pose update rejected", frame.index, frame.stem)
         if cfg.tracking.fine_max_iters and not fine.converged and not fine.nonfinite:
             w.flags.append("tracking_not_converged")
-        w.last_render = fine.last_render or coarse.last_render
+
+    def _retry_from(self, T_prev: torch.Tensor, T_start: torch.Tensor, tf, included: set[int],
+                    w: _FrameWork) -> PhaseResult | None:
+        """A fine phase from the last tracked pose when tracking started elsewhere; its
+        result if plausible, else None."""
+        if torch.equal(T_start.to(torch.float64), T_prev):
+            return None
+        retry = self.tracker.fine(self.gaussians, T_prev, tf, included, self.exposure)
+        w.timing["retry"] = retry.time_ms
+        return retry if self._plausible_step(retry.T_w2c, T_prev, tf, retry.exposure) else None
 
     def _decide(self, w: _FrameWork, coarse: PhaseResult, pyramid: list, excluded_before: set[int]) -> None:
         """Each present object's decision this frame, and the set excluded from now on."""
@@ -670,8 +653,10 @@ class SlamSystem:
         w.moved_on = {oid for oid in dyn_now & w.excluded
                       if self.n_keyframes_mapped > self._excluded_at_keyframe.get(oid, 0)}
 
-    def _accept_pose(self, w: _FrameWork, coarse: PhaseResult, fine: PhaseResult, tf) -> None:
-        """The fine pose, or the coarse one, or the last tracked one (the frame is lost)."""
+    def _accept_pose(self, w: _FrameWork, coarse: PhaseResult, fine: PhaseResult, tf, T_start: torch.Tensor,
+                     included: set[int]) -> None:
+        """The fine pose, or the coarse one, or a fine phase's from the last tracked pose, or
+        that pose itself (the frame is lost)."""
         frame = w.frame
         T = fine.T_w2c
         T_prev = se3_inverse(torch.as_tensor(self.poses_c2w[-1], dtype=torch.float64))
@@ -686,6 +671,12 @@ class SlamSystem:
             if not torch.equal(coarse.T_w2c, T) and self._plausible_step(coarse.T_w2c, T_prev, tf, coarse.exposure):
                 T, exposure = coarse.T_w2c, coarse.exposure
                 w.flags.append("fine_rejected")
+            elif (retry := self._retry_from(T_prev, T_start, tf, included, w)) is not None:
+                # The guess led both phases astray (a turn that stopped, say): the map may
+                # still explain the frame from the last tracked pose.
+                T, exposure = retry.T_w2c, retry.exposure
+                w.flags.append("retried_from_previous")
+                w.last_render = retry.last_render
             else:
                 T, exposure = T_prev, self.exposure
                 w.flags.append("tracking_rejected")
