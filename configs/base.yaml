@@ -45,7 +45,8 @@ dynamics:
   depth_margin_m: 0.15   # > 0; an object's pixel observed nearer than the map's surface by more than this disagrees
   depth_conflict: 0.3    # [0, 1]; flows_and_depth: dynamic when more than this share of its pixels disagree
   flows_frames: 2        # >= 1; flows_and_depth: frames in a row the flows alone must call an object dynamic
-                         # to exclude it again after it came back (one noisy verdict must not undo a return)
+                         # to exclude it (their verdicts on static furniture come one at a time, on walking
+                         # people in runs); the depth evidence excludes at once
   filter: lifecycle      # lifecycle (the paper's table: new objects in use, out until 3 static frames) |
                          # evidence (each object's log-odds of moving, accumulated over its frames; a new
                          # object is undecided, out of tracking, until shown static: on trial, docs/experiments.md)

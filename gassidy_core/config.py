@@ -351,7 +351,7 @@ class DynamicsConfig(_Section):
     evidence: Literal["flows", "flows_and_depth"] = _field(
         "flows_and_depth", "what makes an object dynamic: flows = the paper's loss flows -> GMM -> theta alone; "
         "flows_and_depth = its pixels in the free space of the frame free_space_gap back, or else in front of the "
-        "map's depth (depth_conflict), or the flows (flows_frames in a row for an object that came back)"
+        "map's depth (depth_conflict), or the flows (flows_frames in a row)"
     )
     depth_margin_m: float = _field(0.15, "observed depth nearer than the rendered by more than this disagrees "
                                    "(metres)", **_POSITIVE)
@@ -359,8 +359,8 @@ class DynamicsConfig(_Section):
         0.3, "flows_and_depth: dynamic when more than this share of the object's pixels disagree", range=(0, 1)
     )
     flows_frames: int = _field(
-        2, "flows_and_depth: frames in a row the flows alone must call an object dynamic to exclude it again "
-        "after it came back (1 = as the first time)", range=(1, None)
+        2, "flows_and_depth: frames in a row the flows alone must call an object dynamic to exclude it (the depth "
+        "evidence excludes at once; 1 = every verdict of the flows, as the paper)", range=(1, None)
     )
     filter: Literal["evidence", "lifecycle"] = _field(
         "lifecycle", "how per-frame verdicts become the excluded set: evidence = each object's log-odds of moving, "

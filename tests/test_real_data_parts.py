@@ -181,9 +181,10 @@ def test_evidence_combination_in_both_readings():
     conflicts = {1: 0.01, 2: 0.5, 3: float("nan"), 4: 0.6, 5: 0.1}
     streak = {1: 1, 2: 1, 3: 2}
     # the paper's reading: the GMM alone, whatever the depth says, from the first frame on
-    two = {1: 2, 2: 2, 3: 2}
-    assert combine_evidence(flows, conflicts, "flows", 0.3, streak, two) == {1: "flows", 2: "flows", 3: "flows"}
-    # with depth: 4 stands in front of the map; the flows alone need two frames in a row (3)
-    got = combine_evidence(flows, conflicts, "flows_and_depth", 0.3, streak, two)
+    assert combine_evidence(flows, conflicts, "flows", 0.3, streak, 2) == {1: "flows", 2: "flows", 3: "flows"}
+    # with depth: 4 stands in front of the map at once; the flows alone need two frames in a
+    # row (3), whether the object is new or came back
+    got = combine_evidence(flows, conflicts, "flows_and_depth", 0.3, streak, 2)
     assert got == {2: "flows+depth", 3: "flows", 4: "depth"}
     assert 1 in combine_evidence(flows, conflicts, "flows_and_depth", 0.3, streak)  # default: one frame
+    assert 1 in combine_evidence(flows, conflicts, "flows_and_depth", 0.3, None, 2)  # no streaks: at once

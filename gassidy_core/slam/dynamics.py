@@ -340,22 +340,22 @@ def depth_conflicts(rendered_depth, rendered_alpha, observed_depth, id_image, ob
 
 def combine_evidence(flows_dynamic: Iterable[int], conflicts: dict[int, float], evidence: str,
                      conflict_min: float, flows_streak: dict[int, int] | None = None,
-                     flows_frames: dict[int, int] | None = None) -> dict[int, str]:
+                     flows_frames: int = 1) -> dict[int, str]:
     """This frame's dynamic objects and what made each one so ("flows", "depth",
     "flows+depth"); an object not in the result is static.
 
     ``evidence="flows"`` (the paper): the GMM's verdict alone (``flows_dynamic``).
     ``"flows_and_depth"``: also dynamic when its depth conflict (:func:`depth_conflicts`)
-    exceeds ``conflict_min``; and the flows alone make an object dynamic only once they
-    have called it so in ``flows_frames[id]`` (default 1) of its frames in a row
-    (``flows_streak``: that count per object, this frame included). NaN
-    conflicts (the map has not seen there) are no evidence.
+    exceeds ``conflict_min`` (at once); and the flows alone make an object dynamic only
+    once they have called it so in ``flows_frames`` of its frames in a row
+    (``flows_streak``: that count per object, this frame included; without it, every
+    verdict counts at once). NaN conflicts (the map has not seen there) are no evidence.
     """
     flows_dynamic = {int(oid) for oid in flows_dynamic}
     if evidence != "flows_and_depth":
         return {oid: "flows" for oid in flows_dynamic}
-    streak, need = flows_streak or {}, flows_frames or {}
-    out = {oid: "flows" for oid in flows_dynamic if streak.get(oid, 1) >= need.get(oid, 1)}
+    streak = flows_streak or {}
+    out = {oid: "flows" for oid in flows_dynamic if streak.get(oid, flows_frames) >= flows_frames}
     for oid, c in conflicts.items():
         if c > conflict_min:
             out[oid] = "flows+depth" if oid in flows_dynamic else "depth"

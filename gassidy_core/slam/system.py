@@ -364,20 +364,6 @@ class SlamSystem:
         masked[unusable] = UNUSABLE_ID
         return masked, outliers
 
-    def _flows_frames_needed(self, present: list[int], excluded_now: set[int]) -> dict[int, int]:
-        """Frames in a row the flows alone must call each object dynamic: one, as the paper,
-        except for an object that came back after an exclusion (it stopped and was judged
-        static again): then ``dynamics.flows_frames``, so that one noisy verdict does not undo
-        the return (measured: a stopped synthetic box re-excluded in 5 of its last 14 frames
-        by single verdicts; the flows' verdicts on static furniture are scattered, on walking
-        people they come in runs)."""
-        need = {}
-        for oid in present:
-            came_back = oid in self.lifecycle and oid not in excluded_now \
-                and self.lifecycle.state(oid).times_dynamic > 0
-            need[oid] = self.cfg.dynamics.flows_frames if came_back else 1
-        return need
-
     @property
     def _wants_free_space(self) -> bool:
         return self.cfg.slam.dynamic and self.cfg.dynamics.free_space_gap > 0
@@ -641,8 +627,7 @@ class SlamSystem:
             for oid in present:
                 self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
             w.dynamic_by = combine_evidence(flows_dynamic, depth_evidence(w.conflicts, w.free), d.evidence,
-                                            d.depth_conflict, self._flows_streak,
-                                            self._flows_frames_needed(present, excluded_before))
+                                            d.depth_conflict, self._flows_streak, d.flows_frames)
             dyn_now = set(w.dynamic_by)
             w.excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
         for oid in w.excluded - excluded_before:
