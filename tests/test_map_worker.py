@@ -250,7 +250,11 @@ def test_long_run_interleaved_systems_give_the_result_of_a_run_alone(walking):
     spec = importlib.util.spec_from_file_location("long_run_bench", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    sets = ["mapping.threaded=true", "mapping.join_frames=2", "keyframes.max_gap=2"]
+    # Five iterations a phase (the fast settings) do not follow this camera's translation
+    # from a start that holds its centre (frames 10-13 lost, so no keyframe there); this
+    # test is about interleaving, so the start carries the whole last motion.
+    sets = ["mapping.threaded=true", "mapping.join_frames=2", "keyframes.max_gap=2",
+            "tracking.motion_model=constant_velocity"]
     alone, ev_alone = run(walking, sets)
     rec, systems = bench.interleaved(walking, load_config("synthetic", SETTINGS + sets), window=4)
     late, early = systems["late"], systems["early"]
