@@ -20,7 +20,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 import torch
@@ -569,8 +569,8 @@ class SlamSystem:
         pyramid = tracking_pyramid(frame.rgb, w.depth, ids_coarse, w.present, self.intrinsics, w.lam,
                                    cfg.tracking.resolution_scale, cfg.tracking.pyramid_levels)
         w.fine_level = pyramid[0]
-        coarse, w.flows = self.tracker.coarse(self.gaussians, T_init, without_depth(pyramid[-1], outliers),
-                                              self.exposure)
+        coarse_level = without_depth(pyramid[-1], outliers)
+        coarse, w.flows = self.tracker.coarse(self.gaussians, T_init, coarse_level, self.exposure)
         w.timing["coarse"] = coarse.time_ms
         t0 = time.perf_counter()
         self._decide(w, coarse, pyramid, excluded_before)
@@ -587,7 +587,8 @@ class SlamSystem:
         fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, included, coarse.exposure, coarse)
         w.timing["fine"] = fine.time_ms
         w.last_render = fine.last_render or coarse.last_render
-        self._accept_pose(w, coarse, fine, tf, T_init, included)
+        self._accept_pose(w, coarse, fine, tf, T_init, lambda T_prev: self._retry_from(T_prev, coarse_level, tf,
+                                                                                      included, w))
         w.iters = (coarse.iterations, fine.iterations)
         if coarse.nonfinite or fine.nonfinite:
             w.flags.append("nonfinite_loss")
@@ -595,15 +596,19 @@ class SlamSystem:
         if cfg.tracking.fine_max_iters and not fine.converged and not fine.nonfinite:
             w.flags.append("tracking_not_converged")
 
-    def _retry_from(self, T_prev: torch.Tensor, T_start: torch.Tensor, tf, included: set[int],
+    def _retry_from(self, T_prev: torch.Tensor, coarse_level, tf, included: set[int],
                     w: _FrameWork) -> PhaseResult | None:
-        """A fine phase from the last tracked pose when tracking started elsewhere; its
-        result if plausible, else None."""
-        if torch.equal(T_start.to(torch.float64), T_prev):
-            return None
-        retry = self.tracker.fine(self.gaussians, T_prev, tf, included, self.exposure)
-        w.timing["retry"] = retry.time_ms
-        return retry if self._plausible_step(retry.T_w2c, T_prev, tf, retry.exposure) else None
+        """Both phases again from the last tracked pose: the fine result, or else the coarse
+        one, if plausible; else None. Its own coarse phase matters: a fine phase alone, its
+        rate decaying, stops part of the way to a pose beyond the motion cap, and that part
+        would pass as plausible."""
+        coarse, _ = self.tracker.coarse(self.gaussians, T_prev, coarse_level, self.exposure)
+        fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, included, coarse.exposure, coarse)
+        w.timing["retry"] = coarse.time_ms + fine.time_ms
+        for phase in (fine, coarse):
+            if self._plausible_step(phase.T_w2c, T_prev, tf, phase.exposure):
+                return phase
+        return None
 
     def _decide(self, w: _FrameWork, coarse: PhaseResult, pyramid: list, excluded_before: set[int]) -> None:
         """Each present object's decision this frame, and the set excluded from now on."""
@@ -639,7 +644,7 @@ class SlamSystem:
                       if self.n_keyframes_mapped > self._excluded_at_keyframe.get(oid, 0)}
 
     def _accept_pose(self, w: _FrameWork, coarse: PhaseResult, fine: PhaseResult, tf, T_start: torch.Tensor,
-                     included: set[int]) -> None:
+                     retry: Callable[[torch.Tensor], PhaseResult | None]) -> None:
         """The fine pose, or the coarse one, or a fine phase's from the last tracked pose, or
         that pose itself (the frame is lost)."""
         frame = w.frame
@@ -656,12 +661,12 @@ class SlamSystem:
             if not torch.equal(coarse.T_w2c, T) and self._plausible_step(coarse.T_w2c, T_prev, tf, coarse.exposure):
                 T, exposure = coarse.T_w2c, coarse.exposure
                 w.flags.append("fine_rejected")
-            elif (retry := self._retry_from(T_prev, T_start, tf, included, w)) is not None:
+            elif not torch.equal(T_start.to(torch.float64), T_prev) and (again := retry(T_prev)) is not None:
                 # The guess led both phases astray (a turn that stopped, say): the map may
                 # still explain the frame from the last tracked pose.
-                T, exposure = retry.T_w2c, retry.exposure
+                T, exposure = again.T_w2c, again.exposure
                 w.flags.append("retried_from_previous")
-                w.last_render = retry.last_render
+                w.last_render = again.last_render
             else:
                 T, exposure = T_prev, self.exposure
                 w.flags.append("tracking_rejected")
