@@ -41,6 +41,7 @@ __all__ = [
     "RenderConfig",
     "LossConfig",
     "TrackingConfig",
+    "MotionModel",
     "DynamicsConfig",
     "KeyframeConfig",
     "MappingConfig",
@@ -259,6 +260,9 @@ _LEFT_OPEN = (False, True)
 _RIGHT_OPEN = (True, False)
 _POSITIVE: dict[str, Any] = {"range": (0, None), "closed": _LEFT_OPEN}  # "> 0"
 
+#: Where tracking starts (``tracking.motion_model``; gassidy_core/slam/motion_model.py).
+MotionModel = Literal["rotation", "damped", "constant_velocity", "none"]
+
 
 @dataclass(frozen=True)
 class RenderConfig(_Section):
@@ -317,10 +321,12 @@ class TrackingConfig(_Section):
         True, "fine phase: Adam continues from the coarse phase's moment estimates instead of starting afresh "
         "(a fresh Adam's first step is the full learning rate on every coordinate, away from the coarse pose)"
     )
-    motion_model: Literal["rotation", "constant_velocity", "none"] = _field(
+    motion_model: MotionModel = _field(
         "rotation", "where tracking starts: rotation (the last frame's rotation carried on about the camera's "
-        "centre, the centre held), constant_velocity (the last frame's motion repeated) or none (the previous "
-        "pose); a last step above 10 cm or 10 deg is a tracking failure and is not extrapolated"
+        "centre, the centre held), damped (each part of the last motion, translation and rotation, scaled by "
+        "how well each step foretold the next over the last second: its lag-1 autocorrelation, in [0, 1]), "
+        "constant_velocity (the last frame's motion repeated) or none (the previous pose); a last step above "
+        "10 cm or 10 deg is a tracking failure and is not extrapolated"
     )
     exposure: bool = _field(True, "optimise a per-frame affine exposure (brightness) correction, as MonoGS")
     resolution_scale: float = _field(
