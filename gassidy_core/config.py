@@ -328,6 +328,11 @@ class TrackingConfig(_Section):
         "constant_velocity (the last frame's motion repeated) or none (the previous pose); a last step above "
         "10 cm or 10 deg is a tracking failure and is not extrapolated"
     )
+    object_weight: Literal["pixels", "equal"] = _field(
+        "pixels", "fine phase: each object in use weighs in proportion to its pixels (the loss is the mean over "
+        "every pixel in use, background or object) or equal (the paper's L_B + sum_j L_O(j): each object's "
+        "mean loss counts as much as the whole background's, however small the object)"
+    )
     exposure: bool = _field(True, "optimise a per-frame affine exposure (brightness) correction, as MonoGS")
     resolution_scale: float = _field(
         0.5, "tracking renders at this fraction of the processing resolution", range=(0, 1), closed=_LEFT_OPEN

@@ -16,7 +16,7 @@ from gassidy_core.slam.events import FrameProcessed, KeyframeAdded
 from gassidy_core.slam.mapping import Keyframe, Mapper
 from gassidy_core.slam.metrics import RunMetrics
 from gassidy_core.slam.system import SlamSystem
-from gassidy_core.slam.tracking import Tracker, depth_outliers, make_tracking_frame, without_depth
+from gassidy_core.slam.tracking import Tracker, depth_outliers, fine_weights, make_tracking_frame, without_depth
 
 W, H = 160, 120
 
@@ -338,3 +338,41 @@ def test_a_guess_that_leads_both_phases_astray_is_retried_from_the_previous_pose
     assert "retried_from_previous" in ev.flags and "tracking_rejected" not in ev.flags, ev.flags
     assert error(ev, 5) < before + 0.005, (error(ev, 5), before)
     assert "retry" in ev.timing_ms
+
+
+def test_fine_weights_give_each_object_its_pixels_over_the_backgrounds(static_map):
+    ids = np.zeros((H, W), np.int64)
+    ids[10:30, 10:50] = 4        # 800 px
+    ids[60:65, 100:110] = 9      # 50 px
+    ids[0, :8] = -1              # unusable: in no set
+    tf = make_tracking_frame(np.zeros((H, W, 3), np.uint8), np.ones((H, W), np.float32), ids, [4, 9],
+                             static_map[2].intrinsics, 0.9, 1.0)
+    background = H * W - 800 - 50 - 8
+    np.testing.assert_allclose(fine_weights(tf.sets, "pixels"), [1.0, 800 / background, 50 / background])
+    np.testing.assert_array_equal(fine_weights(tf.sets, "equal"), [1.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("object_weight", ["pixels", "equal"])
+def test_a_small_object_in_use_pulls_the_pose_only_when_it_weighs_as_the_background(static_map, object_weight):
+    """A patch of 1 % of the frame, in use but not where the map has it (a cup moved by a
+    hand, say: 30 cm nearer and another colour). Weighed by its pixels it moves the fine
+    pose by no more than a clean frame's error; weighed as the whole background (the
+    paper's sum of means) it pulls the pose away."""
+    cfg, gmap, tf, T_gt = static_map
+    cfg_t = replace(cfg.tracking, object_weight=object_weight)
+    ids = np.zeros((H, W), np.int64)
+    ids[50:64, 70:84] = 7
+    rgb = (tf.rgb.numpy() * 255).astype(np.uint8)
+    depth = tf.depth_m.numpy().copy()
+    rgb[50:64, 70:84] = [250, 20, 20]
+    depth[50:64, 70:84] -= 0.3
+    frame = make_tracking_frame(rgb, depth, ids, [7], tf.intrinsics, tf.lam, 1.0)
+    T0 = se3_exp(torch.tensor([0.008, -0.005, 0.004, 0.004, -0.003, 0.002], dtype=torch.float64)) @ T_gt
+    tracker = Tracker(cfg_t, RenderSettings())
+    coarse, _ = tracker.coarse(gmap, T0, frame)
+    fine = tracker.fine(gmap, coarse.T_w2c, frame, {7}, coarse=coarse)
+    err_cm = 100 * float(se3_log(fine.T_w2c @ se3_inverse(T_gt))[:3].norm())
+    if object_weight == "pixels":
+        assert err_cm < 0.5, f"{err_cm:.2f} cm"
+    else:
+        assert err_cm > 1.0, f"{err_cm:.2f} cm: the object's mean loss should pull as much as the background's"

@@ -165,6 +165,12 @@ class PixelSets:
     member: Tensor | None = None      # [1 + M, H*W] float: background row, then objects
     slots: Tensor | None = None       # [H*W] int64 in 0..M+1
 
+    def pixel_counts(self) -> np.ndarray:
+        """Pixels in each set [1 + M] (float64): the background, then the objects in order."""
+        if self.member is not None:
+            return self.member.sum(dim=1).to(torch.float64).numpy()
+        return torch.bincount(self.slots, minlength=self.n_objects + 2)[: self.n_objects + 1].to(torch.float64).numpy()
+
 
 def _slots_from_id_image(ids: Tensor, object_ids: Sequence[int] | None) -> tuple[Tensor, list[int]]:
     """The slot of every pixel: 0 background, 1..M the listed objects, M+1 anything else.

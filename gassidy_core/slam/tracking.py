@@ -61,6 +61,18 @@ def resize_ids(id_image: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.resize(np.asarray(id_image, np.int32), (width, height), interpolation=cv2.INTER_NEAREST)
 
 
+def fine_weights(sets: PixelSets, object_weight: str) -> np.ndarray:
+    """Each set's weight [1 + M] in the fine phase's loss, the background's 1
+    (``tracking.object_weight``): ``equal`` gives every object 1, as the paper's
+    ``L_B + sum_j L_O(j)``; ``pixels`` gives it its pixels over the background's, so the
+    weighted sum of the sets' mean losses is the background's scale times the mean over
+    all their pixels, and a small object counts as little as its pixels do."""
+    if object_weight == "equal":
+        return np.ones(1 + sets.n_objects)
+    counts = sets.pixel_counts()
+    return counts / max(counts[0], 1.0)
+
+
 def make_tracking_frame(rgb_u8: np.ndarray, depth_m: np.ndarray, id_image: np.ndarray, object_ids: list[int],
                         intrinsics: Intrinsics, lam: float, scale: float) -> TrackingFrame:
     """Downscale a frame for tracking (area for colour; block means of agreeing valid
@@ -265,7 +277,8 @@ class Tracker:
         """``L_B + sum_{j included} L_O(j)`` until it has made no new minimum for
         ``fine_patience`` iterations; the pose of its minimum. With
         ``tracking.fine_warm_start``, Adam goes on from ``coarse``'s moments."""
-        weights = np.array([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
+        used = np.array([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
+        weights = used * fine_weights(frame.sets, self.cfg.object_weight)
         return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters,
                               patience=self.cfg.fine_patience,
                               lr_decay=self.cfg.fine_lr_decay, exposure=exposure, lr_scale=self.cfg.fine_lr_scale,
