@@ -26,8 +26,9 @@ tracking:
                          # camera's centre, the centre held) | constant_velocity (the last frame's motion
                          # repeated) | none (the previous pose); a last step above 10 cm / 10 deg is a
                          # failure, not a velocity
-  object_weight: pixels  # fine phase: each object in use weighs as its pixels do (the mean over all pixels in
-                         # use) | equal (the paper's L_B + sum_j L_O(j): each object's mean as much as the background's)
+  object_weight: equal   # fine phase: equal (the paper's L_B + sum_j L_O(j): each object's mean loss as much as
+                         # the background's) | pixels (each object in use weighs as its pixels do: half the
+                         # fine iterations on the real slices, but synthetic walking 2.33 cm against 1.04)
   exposure: true         # optimise a per-frame affine exposure correction (auto exposure), as MonoGS
   resolution_scale: 0.5  # (0, 1]; tracking renders at this fraction of the processing resolution
   depth_outlier_factor: 0.0  # >= 0; background pixels whose depth the map contradicts by more than this many

@@ -328,10 +328,10 @@ class TrackingConfig(_Section):
         "constant_velocity (the last frame's motion repeated) or none (the previous pose); a last step above "
         "10 cm or 10 deg is a tracking failure and is not extrapolated"
     )
-    object_weight: Literal["pixels", "equal"] = _field(
-        "pixels", "fine phase: each object in use weighs in proportion to its pixels (the loss is the mean over "
-        "every pixel in use, background or object) or equal (the paper's L_B + sum_j L_O(j): each object's "
-        "mean loss counts as much as the whole background's, however small the object)"
+    object_weight: Literal["equal", "pixels"] = _field(
+        "equal", "fine phase: equal (the paper's L_B + sum_j L_O(j): each object's mean loss counts as much as "
+        "the whole background's, however small the object) or pixels (each object in use weighs in proportion "
+        "to its pixels: the loss is the mean over every pixel in use, background or object)"
     )
     exposure: bool = _field(True, "optimise a per-frame affine exposure (brightness) correction, as MonoGS")
     resolution_scale: float = _field(
