@@ -320,7 +320,7 @@ def test_tracking_without_the_depth_outliers_is_not_pulled_by_an_unmasked_mover(
 def test_a_guess_that_leads_both_phases_astray_is_retried_from_the_previous_pose(monkeypatch):
     """A start pose 9 cm and 9 deg off (within the per-frame cap, beyond the phases' reach,
     as when a fast turn stops): neither phase lands on a pose the map explains better than
-    the last one. The frame must not be lost: a fine phase from the previous pose tracks it."""
+    the last one. The frame must not be lost: both phases again from the previous pose track it."""
     import gassidy_core.slam.system as system_module
 
     seq = generate_sequence("static", n_frames=8, width=W, height=H, seed=0)

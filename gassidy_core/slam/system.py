@@ -587,8 +587,8 @@ class SlamSystem:
         fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, included, coarse.exposure, coarse)
         w.timing["fine"] = fine.time_ms
         w.last_render = fine.last_render or coarse.last_render
-        self._accept_pose(w, coarse, fine, tf, T_init, lambda T_prev: self._retry_from(T_prev, coarse_level, tf,
-                                                                                      included, w))
+        self._accept_pose(w, coarse, fine, tf,
+                          lambda T_prev: self._retry_from(T_prev, T_init, coarse_level, tf, included, w))
         w.iters = (coarse.iterations, fine.iterations)
         if coarse.nonfinite or fine.nonfinite:
             w.flags.append("nonfinite_loss")
@@ -596,12 +596,14 @@ class SlamSystem:
         if cfg.tracking.fine_max_iters and not fine.converged and not fine.nonfinite:
             w.flags.append("tracking_not_converged")
 
-    def _retry_from(self, T_prev: torch.Tensor, coarse_level, tf, included: set[int],
+    def _retry_from(self, T_prev: torch.Tensor, T_start: torch.Tensor, coarse_level, tf, included: set[int],
                     w: _FrameWork) -> PhaseResult | None:
-        """Both phases again from the last tracked pose: the fine result, or else the coarse
-        one, if plausible; else None. Its own coarse phase matters: a fine phase alone, its
-        rate decaying, stops part of the way to a pose beyond the motion cap, and that part
-        would pass as plausible."""
+        """Both phases again from the last tracked pose, when tracking started elsewhere
+        (``T_start``): the fine result, or else the coarse one, if plausible; else None.
+        Its own coarse phase matters: a fine phase alone, its rate decaying, stops part of
+        the way to a pose beyond the motion cap, and that part would pass as plausible."""
+        if torch.equal(T_start.to(torch.float64), T_prev):
+            return None
         coarse, _ = self.tracker.coarse(self.gaussians, T_prev, coarse_level, self.exposure)
         fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, included, coarse.exposure, coarse)
         w.timing["retry"] = coarse.time_ms + fine.time_ms
@@ -643,9 +645,9 @@ class SlamSystem:
         w.moved_on = {oid for oid in dyn_now & w.excluded
                       if self.n_keyframes_mapped > self._excluded_at_keyframe.get(oid, 0)}
 
-    def _accept_pose(self, w: _FrameWork, coarse: PhaseResult, fine: PhaseResult, tf, T_start: torch.Tensor,
+    def _accept_pose(self, w: _FrameWork, coarse: PhaseResult, fine: PhaseResult, tf,
                      retry: Callable[[torch.Tensor], PhaseResult | None]) -> None:
-        """The fine pose, or the coarse one, or a fine phase's from the last tracked pose, or
+        """The fine pose, or the coarse one, or ``retry``'s from the last tracked pose, or
         that pose itself (the frame is lost)."""
         frame = w.frame
         T = fine.T_w2c
@@ -661,7 +663,7 @@ class SlamSystem:
             if not torch.equal(coarse.T_w2c, T) and self._plausible_step(coarse.T_w2c, T_prev, tf, coarse.exposure):
                 T, exposure = coarse.T_w2c, coarse.exposure
                 w.flags.append("fine_rejected")
-            elif not torch.equal(T_start.to(torch.float64), T_prev) and (again := retry(T_prev)) is not None:
+            elif (again := retry(T_prev)) is not None:
                 # The guess led both phases astray (a turn that stopped, say): the map may
                 # still explain the frame from the last tracked pose.
                 T, exposure = again.T_w2c, again.exposure
