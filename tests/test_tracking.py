@@ -376,3 +376,25 @@ def test_a_small_object_in_use_pulls_the_pose_only_when_it_weighs_as_the_backgro
         assert err_cm < 0.5, f"{err_cm:.2f} cm"
     else:
         assert err_cm > 1.0, f"{err_cm:.2f} cm: the object's mean loss should pull as much as the background's"
+
+
+def test_coarse_phase_keeps_its_lowest_loss_iterate_and_the_same_loss_flows(static_map):
+    """``tracking.coarse_pose``: lowest returns the iterate whose background loss was the
+    lowest of the K it recorded (re-evaluated there: the same value); last returns the pose
+    after the K-th step, which no loss checked. Started at the optimum, Adam's full-rate
+    steps leave it, so the last step explains the frame worse than the start did, while the
+    lowest iterate never does. The K recorded losses (the loss flows) are the same."""
+    cfg, gmap, tf, T_gt = static_map
+    results = {}
+    for mode in ("lowest", "last"):
+        tracker = Tracker(replace(cfg.tracking, coarse_pose=mode), RenderSettings())
+        coarse, flows = tracker.coarse(gmap, T_gt, tf)
+        at_result = tracker.background_loss(gmap, coarse.T_w2c, tf, coarse.exposure)
+        results[mode] = (coarse, flows, at_result)
+    (low, low_flows, at_low), (last, last_flows, at_last) = results["lowest"], results["last"]
+    np.testing.assert_array_equal(low_flows.background, last_flows.background)
+    assert low.iterations == last.iterations == cfg.tracking.coarse_iters
+    assert at_low == pytest.approx(float(low_flows.background.min()), rel=1e-5)
+    start = low_flows.background[0]   # the first iterate is the start pose
+    assert at_low <= start
+    assert at_last > start, (at_last, start)

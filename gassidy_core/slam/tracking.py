@@ -156,7 +156,7 @@ class Tracker:
     def _optimise(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, weights: np.ndarray,
                   max_iters: int, patience: int | None, lr_decay: float = 1.0,
                   exposure: tuple[float, float] = (0.0, 0.0), lr_scale: float = 1.0,
-                  warm: Adam | None = None) -> PhaseResult:
+                  warm: Adam | None = None, keep_lowest: bool | None = None) -> PhaseResult:
         """Minimise ``sum_c weights[c] * L_c`` over the pose; record every L_c per iteration.
 
         weights: np.ndarray  # [1 + M] 1 for the components that drive the pose, 0 otherwise
@@ -165,6 +165,8 @@ class Tracker:
                          # ``max_iters`` and keep the last step, as the coarse phase does)
         exposure         # (a, b) to start from; optimised with the pose when tracking.exposure
         warm             # an earlier phase's optimizer whose moment estimates this one goes on from
+        keep_lowest      # return the iterate of the lowest driving loss rather than the last
+                         # step (default: when there is a patience)
         """
         t0 = time.perf_counter()
         T_start = T_start.to(torch.float64)
@@ -182,13 +184,15 @@ class Tracker:
         # The Gaussians that can reach the view from around the start pose, once per phase.
         subset, objective = self._objective(gmap, T_start_np, frame)
         used = weights > 0
+        if keep_lowest is None:
+            keep_lowest = patience is not None
 
         it = 0
         for it in range(1, max_iters + 1):
             # Pixel counts (co-visibility) only where the phase may end: every fine iteration,
             # the coarse phase's last (objective.output renders them if it ends early).
             comp = objective.evaluate(state[:6], T_start_np, (float(state[6]), float(state[7])),
-                                      counts=patience is not None or it == max_iters)
+                                      counts=keep_lowest or it == max_iters)
             history.append(comp)
             driving = comp[used]
             # NaN = an empty pixel set (no evidence, contributes nothing); inf = broken.
@@ -198,12 +202,12 @@ class Tracker:
             if np.isnan(driving).all():
                 break  # no pixel of the driving components: nothing to optimise on
             good, good_start = state.copy(), T_start_np
-            if patience is not None:
+            if keep_lowest:
                 total = float(np.nansum(driving))
                 if total < best_loss:
                     best, best_start, best_loss, best_it = state.copy(), T_start_np, total, it
                     best_view = (subset, objective.output)   # its render, for the co-visibility
-                elif it - best_it >= patience:
+                elif patience is not None and it - best_it >= patience:
                     converged = True
                     break
             g_xi, g_expo = objective.gradient(weights)
@@ -222,9 +226,9 @@ class Tracker:
                 T_start_np = se3_exp_np(state[:6]) @ T_start_np
                 state[:6] = 0.0
                 subset, objective = self._objective(gmap, T_start_np, frame)
-        # A phase with a patience returns its lowest loss; one without keeps its last step;
-        # one that hit a non-finite loss falls back to the last pose with a finite loss.
-        if patience is not None and best_loss < np.inf:
+        # A phase that keeps its lowest loss returns that iterate; one that does not keeps its
+        # last step; one that hit a non-finite loss falls back to the last pose with a finite loss.
+        if keep_lowest and best_loss < np.inf:
             final, start = best, best_start
         elif nonfinite or not history:
             final, start = good, good_start
@@ -259,11 +263,12 @@ class Tracker:
 
     def coarse(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame,
                exposure: tuple[float, float] = (0.0, 0.0)) -> tuple[PhaseResult, LossFlows]:
-        """K iterations on the background loss; returns the phase and the loss flows."""
+        """K iterations on the background loss; returns the phase (its pose: the iterate of
+        the lowest loss, or the last step, ``tracking.coarse_pose``) and the loss flows."""
         weights = np.zeros(1 + len(frame.object_ids))
         weights[0] = 1.0
         res = self._optimise(gmap, T_start, frame, weights, self.cfg.coarse_iters, patience=None,
-                             exposure=exposure)
+                             exposure=exposure, keep_lowest=self.cfg.coarse_pose == "lowest")
         flows = None
         if res.losses.shape[0] >= 2:
             flows = LossFlows(
