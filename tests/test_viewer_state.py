@@ -120,6 +120,25 @@ def test_inbox_returns_at_once_and_keeps_only_the_newest_snapshot():
     assert inbox.drain() == ([], None)
 
 
+def test_a_new_runs_first_map_is_kept_and_an_earlier_runs_is_not():
+    """The first frame's map can arrive before that frame's event: a drain that finds
+    RunStarted and a snapshot but no frame yet keeps the snapshot; one held from the run
+    before a RunStarted is dropped."""
+    inbox, history = EventInbox(), RunHistory()
+    inbox(run_started())
+    first_map = snapshot(4)
+    inbox(first_map)
+    history.ingest(*inbox.drain())
+    assert history.snapshot is first_map
+    inbox(snapshot(5))        # the old run's last map, then a new run before the next drain
+    inbox(run_started())
+    inbox(frame_event(0))
+    events, snap = inbox.drain()
+    assert snap is None
+    history.ingest(events, snap)
+    assert history.generation == 2 and history.snapshot is None
+
+
 def test_inbox_does_not_wait_for_a_busy_viewer():
     """The update thread holding the history (drawing) must not hold up the SLAM thread."""
     inbox, history = EventInbox(), RunHistory()

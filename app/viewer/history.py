@@ -105,11 +105,14 @@ class EventInbox:
             if isinstance(event, MapSnapshot):
                 self._snapshot = event
             else:
+                if isinstance(event, RunStarted):
+                    self._snapshot = None   # an earlier run's map: the snapshot held is always this run's
                 self._events.append((now, event))
         self.has_new.set()
 
     def drain(self) -> tuple[list[tuple[float, Any]], MapSnapshot | None]:
-        """(arrival time, event) pairs since the last call, and the newest snapshot (or None)."""
+        """(arrival time, event) pairs since the last call, and the newest snapshot since the
+        last RunStarted (or None)."""
         with self._lock:
             events, self._events = list(self._events), deque()
             snap, self._snapshot = self._snapshot, None
@@ -280,7 +283,9 @@ class RunHistory:
                 elif isinstance(event, RunFinished):
                     self.finished = event
                     changed.add("finished")
-            if snapshot is not None and (self.frames or "run" not in changed):
+            # The inbox drops a snapshot on RunStarted, so one that comes with a batch holding
+            # RunStarted was made after it (the first frame's map can come before the frame).
+            if snapshot is not None:
                 self.snapshot = snapshot
                 changed.add("map")
         return changed
