@@ -162,7 +162,7 @@ class Tracker:
         weights: np.ndarray  # [1 + M] 1 for the components that drive the pose, 0 otherwise
         patience         # stop once the driving loss has made no new minimum for this many
                          # iterations and return the pose of the minimum (None: run all
-                         # ``max_iters`` and keep the last step, as the coarse phase does)
+                         # ``max_iters``, as the coarse phase does)
         exposure         # (a, b) to start from; optimised with the pose when tracking.exposure
         warm             # an earlier phase's optimizer whose moment estimates this one goes on from
         keep_lowest      # return the iterate of the lowest driving loss rather than the last
@@ -189,8 +189,9 @@ class Tracker:
 
         it = 0
         for it in range(1, max_iters + 1):
-            # Pixel counts (co-visibility) only where the phase may end: every fine iteration,
-            # the coarse phase's last (objective.output renders them if it ends early).
+            # Pixel counts (co-visibility) only where the phase may end: every iteration of a
+            # phase that keeps its lowest, else the last (objective.output renders them if it
+            # ends early).
             comp = objective.evaluate(state[:6], T_start_np, (float(state[6]), float(state[7])),
                                       counts=keep_lowest or it == max_iters)
             history.append(comp)
