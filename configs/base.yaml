@@ -29,7 +29,7 @@ tracking:
   object_weight: equal   # fine phase: equal (the paper's L_B + sum_j L_O(j): each object's mean loss as much as
                          # the background's) | pixels (each object in use weighs as its pixels do: half the
                          # fine iterations on the real slices, but synthetic walking 2.33 cm against 1.04)
-  coarse_pose: last      # last (after the K-th step) | lowest (the coarse iterate of the lowest background loss)
+  coarse_pose: lowest    # lowest (the coarse iterate of the lowest background loss) | last (after the K-th step)
   exposure: true         # optimise a per-frame affine exposure correction (auto exposure), as MonoGS
   resolution_scale: 0.5  # (0, 1]; tracking renders at this fraction of the processing resolution
   depth_outlier_factor: 0.0  # >= 0; background pixels whose depth the map contradicts by more than this many

@@ -334,10 +334,9 @@ class TrackingConfig(_Section):
         "to its pixels: the loss is the mean over every pixel in use, background or object)"
     )
     coarse_pose: Literal["last", "lowest"] = _field(
-        "last", "the coarse phase's pose: last (after the K-th step, which no loss has checked: Adam's steps stay "
-        "near the learning rate, so it can end further from the optimum than it began) or lowest (of the K "
-        "iterates, the one whose background loss was lowest: better poses on the real slices, but the next "
-        "frames' loss flows then show a distant walker less clearly)"
+        "lowest", "the coarse phase's pose: lowest (of the K iterates, the one whose background loss was lowest) "
+        "or last (after the K-th step, which no loss has checked: Adam's steps stay near the learning rate, so it "
+        "can end further from the optimum than it began)"
     )
     exposure: bool = _field(True, "optimise a per-frame affine exposure (brightness) correction, as MonoGS")
     resolution_scale: float = _field(

@@ -188,3 +188,18 @@ def test_evidence_combination_in_both_readings():
     assert got == {2: "flows+depth", 3: "flows", 4: "depth"}
     assert 1 in combine_evidence(flows, conflicts, "flows_and_depth", 0.3, streak)  # default: one frame
     assert 1 in combine_evidence(flows, conflicts, "flows_and_depth", 0.3, None, 2)  # no streaks: at once
+
+
+def test_one_flows_verdict_keeps_an_excluded_object_out_but_does_not_exclude_one_in_use():
+    from gassidy_core.slam.dynamics import combine_evidence
+
+    flows = {1, 2}                       # the GMM called both dynamic this frame, first time in a row
+    streak = {1: 1, 2: 1, 3: 0}
+    conflicts = {1: 0.0, 2: 0.0, 3: 0.0}
+    # 1 is in use: one verdict is not enough; 2 is already excluded: it is kept out
+    got = combine_evidence(flows, conflicts, "flows_and_depth", 0.3, streak, 2, held={2, 3})
+    assert got == {2: "flows"}
+    # being held is no evidence by itself: 3 (no verdict, no conflict) is static this frame
+    assert 3 not in got
+    # the paper's reading ignores the run and the hold alike
+    assert combine_evidence(flows, conflicts, "flows", 0.3, streak, 2, held={2}) == {1: "flows", 2: "flows"}

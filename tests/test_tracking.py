@@ -292,7 +292,7 @@ def test_tracking_without_the_depth_outliers_is_not_pulled_by_an_unmasked_mover(
     """A block of the frame half a metre nearer than the map (something moving that no
     mask covers) pulls the pose when its depth counts; with the pixels the map
     contradicts beyond ten median disagreements at the start pose left out of the depth
-    term (as SlamSystem does), the pose comes back as on the clean frame."""
+    term (as SlamSystem does), the pose comes back to where the clean frame takes it."""
     cfg, gmap, tf, T_gt = static_map
     depth = tf.depth_m.clone()
     depth[20:90, 30:100] -= 0.5
@@ -312,9 +312,12 @@ def test_tracking_without_the_depth_outliers_is_not_pulled_by_an_unmasked_mover(
         fine = tracker.fine(gmap, coarse.T_w2c, frame, set(), coarse=coarse)
         return 100 * float(se3_log(fine.T_w2c @ se3_inverse(T_gt))[:3].norm())
 
-    pulled, robust = error_cm(corrupted), error_cm(without_depth(corrupted, outliers))
+    clean, pulled, robust = error_cm(tf), error_cm(corrupted), error_cm(without_depth(corrupted, outliers))
     assert robust < 0.5, f"{robust:.2f} cm with the outliers left out"
-    assert pulled > 2 * robust, f"{pulled:.2f} cm with them, {robust:.2f} cm without"
+    # The block's pull (0.08-0.10 cm here, whichever coarse pose) is gone without its depth.
+    assert pulled - clean > 0.05, f"{pulled:.2f} cm with the block's depth, {clean:.2f} cm on the clean frame"
+    assert abs(robust - clean) < 0.25 * (pulled - clean), (
+        f"{robust:.2f} cm without the outliers, {clean:.2f} clean, {pulled:.2f} with them")
 
 
 def test_a_guess_that_leads_both_phases_astray_is_retried_from_the_previous_pose(monkeypatch):

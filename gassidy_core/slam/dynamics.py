@@ -340,7 +340,7 @@ def depth_conflicts(rendered_depth, rendered_alpha, observed_depth, id_image, ob
 
 def combine_evidence(flows_dynamic: Iterable[int], conflicts: dict[int, float], evidence: str,
                      conflict_min: float, flows_streak: dict[int, int] | None = None,
-                     flows_frames: int = 1) -> dict[int, str]:
+                     flows_frames: int = 1, held: Iterable[int] = ()) -> dict[int, str]:
     """This frame's dynamic objects and what made each one so ("flows", "depth",
     "flows+depth"); an object not in the result is static.
 
@@ -349,13 +349,18 @@ def combine_evidence(flows_dynamic: Iterable[int], conflicts: dict[int, float], 
     exceeds ``conflict_min`` (at once); and the flows alone make an object dynamic only
     once they have called it so in ``flows_frames`` of its frames in a row
     (``flows_streak``: that count per object, this frame included; without it, every
-    verdict counts at once). NaN conflicts (the map has not seen there) are no evidence.
+    verdict counts at once). The run guards a change of state only: for an object already
+    excluded (``held``), one verdict of the flows counts, so it keeps it out (the
+    lifecycle's static streak starts again). NaN conflicts (the map has not seen there) are
+    no evidence.
     """
     flows_dynamic = {int(oid) for oid in flows_dynamic}
     if evidence != "flows_and_depth":
         return {oid: "flows" for oid in flows_dynamic}
     streak = flows_streak or {}
-    out = {oid: "flows" for oid in flows_dynamic if streak.get(oid, flows_frames) >= flows_frames}
+    held = {int(oid) for oid in held}
+    out = {oid: "flows" for oid in flows_dynamic
+           if oid in held or streak.get(oid, flows_frames) >= flows_frames}
     for oid, c in conflicts.items():
         if c > conflict_min:
             out[oid] = "flows+depth" if oid in flows_dynamic else "depth"

@@ -634,7 +634,8 @@ class SlamSystem:
             for oid in present:
                 self._flows_streak[oid] = self._flows_streak.get(oid, 0) + 1 if oid in flows_dynamic else 0
             w.dynamic_by = combine_evidence(flows_dynamic, depth_evidence(w.conflicts, w.free), d.evidence,
-                                            d.depth_conflict, self._flows_streak, d.flows_frames)
+                                            d.depth_conflict, self._flows_streak, d.flows_frames,
+                                            held=excluded_before)
             dyn_now = set(w.dynamic_by)
             w.excluded = self.lifecycle.update(frame.index, present, dyn_now) if dynamic else set()
         for oid in w.excluded - excluded_before:
