@@ -2,10 +2,17 @@
 (rasterizer.cpp, which also holds the Python bindings) and the per-pixel-set loss sums of
 tracking (segment_losses.cpp).
 
-Built with ``torch.utils.cpp_extension.load`` (ninja) into torch's extension cache. The
-build is specialised to this CPU (``-march=native``), so the cache key includes a hash of
-the CPU's feature flags: a home directory shared by different machines never loads a
-binary built for another instruction set.
+Built with ``torch.utils.cpp_extension.load`` (ninja) into torch's extension cache
+(``TORCH_EXTENSIONS_DIR``, else torch's default root). The build is specialised to this CPU
+(``-march=native``), so the cache key includes a hash of the CPU's feature flags: a home
+directory shared by different machines never loads a binary built for another instruction
+set. The key also holds the Python and torch versions and the sources' folder, so two
+checkouts (or two environments) on one machine each keep their own build instead of
+rebuilding each other's in turn.
+
+A build holds a ``lock`` file in its folder while it compiles; one that was killed leaves
+it behind, and torch then waits for it without a word. :func:`load_extension` says so,
+naming the file, before it waits.
 """
 from __future__ import annotations
 
@@ -14,6 +21,7 @@ import logging
 import os
 import platform
 import shutil
+import sys
 import threading
 from pathlib import Path
 
@@ -34,8 +42,31 @@ def _cpu_tag() -> str:
                 break
     except OSError:
         pass
-    digest = hashlib.sha1(flags.encode() + b"".join(p.read_bytes() for p in _SOURCES)).hexdigest()[:10]
-    return digest
+    import torch
+
+    where = f"{sys.version_info[0]}.{sys.version_info[1]} {torch.__version__} {_SOURCES[0].parent.resolve()}"
+    digest = hashlib.sha1(flags.encode() + where.encode() + b"".join(p.read_bytes() for p in _SOURCES))
+    return digest.hexdigest()[:10]
+
+
+def build_directory(name: str) -> Path:
+    """Where the extension ``name`` is built: its own folder under ``TORCH_EXTENSIONS_DIR``
+    (else torch's default root), as torch's own cache keeps one folder per extension."""
+    from torch.utils.cpp_extension import get_default_build_root
+
+    return Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()) / name
+
+
+def warn_if_locked(build_dir: Path) -> bool:
+    """Log a warning when ``build_dir`` holds a build's lock file (torch waits for it to go,
+    silently and for as long as it stays); returns whether it did."""
+    lock = build_dir / "lock"
+    if not lock.exists():
+        return False
+    log.warning("waiting for the CPU rasterizer build that holds %s: another process is compiling it, or a "
+                "build that was interrupted left the file behind; if no other process is compiling, "
+                "delete it", lock)
+    return True
 
 
 def load_extension():
@@ -57,9 +88,14 @@ def load_extension():
             from torch.utils.cpp_extension import load
 
             log.info("loading the CPU rasterizer (compiled on first use, about a minute)...")
+            name = f"gassidy_cpu_raster_{_cpu_tag()}"
+            build_dir = build_directory(name)
+            build_dir.mkdir(parents=True, exist_ok=True)
+            warn_if_locked(build_dir)
             _module = load(
-                name=f"gassidy_cpu_raster_{_cpu_tag()}",
+                name=name,
                 sources=[str(p) for p in _SOURCES],
+                build_directory=str(build_dir),
                 extra_cflags=["-O3", "-march=native", "-fopenmp", "-fno-math-errno"],
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
