@@ -37,7 +37,7 @@ def test_the_build_goes_to_its_own_folder_under_the_extension_root(fresh_loader,
 
 def test_a_lock_left_by_a_killed_build_is_named_before_the_wait(fresh_loader, caplog):
     calls, root = fresh_loader
-    lock = cpu_ext.build_directory(f"gassidy_cpu_raster_{cpu_ext._cpu_tag()}") / "lock"
+    lock = cpu_ext.build_directory(cpu_ext.extension_name()) / "lock"
     lock.parent.mkdir(parents=True)
     lock.touch()
     with caplog.at_level(logging.WARNING, logger="gassidy.render"):
@@ -54,7 +54,7 @@ def test_two_checkouts_with_the_same_sources_keep_separate_builds(monkeypatch, t
         dst = tmp_path / src.name
         shutil.copyfile(src, dst)
         copies.append(dst)
-    here = cpu_ext._cpu_tag()
+    here = cpu_ext.extension_name()
     monkeypatch.setattr(cpu_ext, "_SOURCES", tuple(copies))
-    assert cpu_ext._cpu_tag() != here
-    assert cpu_ext._cpu_tag() == cpu_ext._cpu_tag()   # stable for one folder
+    assert cpu_ext.extension_name() != here
+    assert cpu_ext.extension_name() == cpu_ext.extension_name()   # stable for one folder

@@ -33,7 +33,9 @@ _module = None
 _error: str | None = None
 
 
-def _cpu_tag() -> str:
+def _build_tag() -> str:
+    """The build's cache key: the CPU's feature flags, the Python and torch versions, the
+    sources' folder and their contents."""
     flags = platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -49,6 +51,11 @@ def _cpu_tag() -> str:
     return digest.hexdigest()[:10]
 
 
+def extension_name() -> str:
+    """The extension's name, which is also its build folder's: one per build key."""
+    return f"gassidy_cpu_raster_{_build_tag()}"
+
+
 def build_directory(name: str) -> Path:
     """Where the extension ``name`` is built: its own folder under ``TORCH_EXTENSIONS_DIR``
     (else torch's default root), as torch's own cache keeps one folder per extension."""
@@ -57,16 +64,14 @@ def build_directory(name: str) -> Path:
     return Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()) / name
 
 
-def warn_if_locked(build_dir: Path) -> bool:
+def warn_if_locked(build_dir: Path) -> None:
     """Log a warning when ``build_dir`` holds a build's lock file (torch waits for it to go,
-    silently and for as long as it stays); returns whether it did."""
+    silently and for as long as it stays)."""
     lock = build_dir / "lock"
-    if not lock.exists():
-        return False
-    log.warning("waiting for the CPU rasterizer build that holds %s: another process is compiling it, or a "
-                "build that was interrupted left the file behind; if no other process is compiling, "
-                "delete it", lock)
-    return True
+    if lock.exists():
+        log.warning("waiting for the CPU rasterizer build that holds %s: another process is compiling it, or a "
+                    "build that was interrupted left the file behind; if no other process is compiling, "
+                    "delete it", lock)
 
 
 def load_extension():
@@ -88,7 +93,7 @@ def load_extension():
             from torch.utils.cpp_extension import load
 
             log.info("loading the CPU rasterizer (compiled on first use, about a minute)...")
-            name = f"gassidy_cpu_raster_{_cpu_tag()}"
+            name = extension_name()
             build_dir = build_directory(name)
             build_dir.mkdir(parents=True, exist_ok=True)
             warn_if_locked(build_dir)
