@@ -70,13 +70,14 @@ def brute_force_precision_recall(decisions, labels: dict[str, dict]):
 
 class FakeSystem:
     """The SlamSystem interface with known outputs: the ground-truth pose plus seeded noise,
-    object ``i`` excluded by ``exclude(frame, id)``, a constant grey render, and
-    ``timing_ms["coarse"] = frame index``. ``on_frame(k)`` runs before frame k is processed."""
+    object ``i`` excluded by ``exclude(frame, id)``, a constant grey render, the tracked
+    exposure ``exposure(frame)`` and ``timing_ms["coarse"] = frame index``. ``on_frame(k)`` runs before frame k is processed."""
 
     GREY = 0.5
 
     def __init__(self, cfg, intrinsics, bus=None, gt_trajectory=None, *, exclude=lambda k, i: False,
-                 on_frame=None):
+                 on_frame=None, exposure=lambda k: (0.0, 0.0)):
+        self.exposure = exposure
         self.bus = bus or EventBus()
         self.intrinsics = intrinsics
         self.gaussians = GaussianMap.empty()
@@ -94,7 +95,8 @@ class FakeSystem:
                                   self.exclude(frame.index, i.id), 0, 0, [0.0]) for i in instances or []]
         timing = {**(timing_ms or {}), "coarse": float(frame.index)}
         event = FrameProcessed(frame.index, frame.timestamp, pose, frame.index == 0, 0.9, 0.999, objects, [],
-                               (5, 5), timing, list(flags), params_changed=list(params_changed))
+                               (5, 5), timing, list(flags), params_changed=list(params_changed),
+                               exposure=self.exposure(frame.index))
         self.poses_c2w.append(pose)
         self.bus.publish(event)
         return event
@@ -392,6 +394,43 @@ def test_metrics_json_matches_independent_references(tmp_path):
     assert m["speed"]["fps"] == pytest.approx(n / m["speed"]["wall_s"])
 
 
+
+def test_image_scores_show_the_render_with_each_frames_tracked_exposure(tmp_path):
+    """The map's colours are one reference brightness; an auto-exposure camera's frame is
+    exp(a) * that + b. Every image score is of the render so corrected (clipped to [0, 1]),
+    in closed form for the constant grey render, and the static pixels with depth are
+    also scored on the map's own colour; decisions.jsonl records (a, b)."""
+    n = 11
+    ds = SyntheticDataset("walking", n_frames=n, width=W, height=H, seed=1)
+    ref = generate_sequence("walking", n_frames=n, width=W, height=H, seed=1)
+
+    def exposure(k):
+        return (0.0, 0.0) if k == 0 else (float(np.log(1.5)) if k == 5 else -0.4, 0.05 * (k == 10))
+
+    out = tmp_path / "run"
+    m = run_sequence(ds, GroundTruthSegmenter(), fast_cfg(), out, progress=False,
+                     system_factory=fake_factory(exposure=exposure)).metrics
+    rows = m["images"]["per_frame"]
+    assert [r["frame"] for r in rows] == [0, 5, 10]
+    grey = np.full((H, W, 3), FakeSystem.GREY)
+    for r in rows:
+        f = ref.frames[r["frame"]]
+        x = f.rgb / 255.0
+        a, b = exposure(r["frame"])
+        shown = np.clip(np.exp(a) * grey + b, 0.0, 1.0)
+        static_depth = (f.extras["instance_ids"] != 1) & (np.nan_to_num(f.depth_m) > 0)
+        assert r["exposure"] == pytest.approx([a, b])
+        assert r["psnr_db"] == pytest.approx(-10 * np.log10(np.mean((x - shown) ** 2)), abs=1e-9)
+        assert r["psnr_static_depth_db"] == pytest.approx(
+            -10 * np.log10(np.mean((x - shown)[static_depth] ** 2)), abs=1e-9)
+        assert r["psnr_static_depth_without_exposure_db"] == pytest.approx(
+            -10 * np.log10(np.mean((x - grey)[static_depth] ** 2)), abs=1e-9)
+    # a gain of 1.5 makes grey 0.75: another image, so the two scores differ there
+    assert rows[1]["psnr_db"] != pytest.approx(rows[1]["psnr_static_depth_without_exposure_db"], abs=0.1)
+    lines = read_decisions(out / "decisions.jsonl").records
+    assert [rec["exposure"] for rec in lines] == [pytest.approx(list(exposure(k))) for k in range(n)]
+
+
 def test_a_viewer_subscribed_before_the_run_sees_each_frame_after_it_is_on_disk(tmp_path):
     """The viewer subscribes to the bus before run_sequence attaches its writer; the writer
     must still go first, so every frame a viewer (or the soak's sampler) counts is already in
@@ -445,3 +484,31 @@ def test_baseline_never_hands_instances_to_the_system_and_skips_segmentation_wit
     run_sequence(ds, CountingSegmenter(), cfg, tmp_path / "b", progress=False, system_factory=factory,
                  labels=no_labels)
     assert calls == []
+
+
+class _DimmedAfterFirst(SyntheticDataset):
+    """The synthetic static room as a camera with auto exposure films it: every frame
+    after the first at 0.7 of the first frame's brightness."""
+
+    GAIN = 0.7
+
+    def _load_raw(self, raw_index: int):
+        frame = super()._load_raw(raw_index)
+        if raw_index > 0:
+            frame.rgb = np.clip(frame.rgb.astype(np.float64) * self.GAIN + 0.5, 0, 255).astype(np.uint8)
+        return frame
+
+
+def test_a_camera_that_dims_its_frames_gets_its_exposure_tracked_and_shown(tmp_path):
+    """The real system: tracking estimates the dimming (a = log 0.7 at frame 5), the event
+    and decisions.jsonl carry it, and the render scored with it explains the dimmed frame
+    better than the map's own colour does."""
+    ds = _DimmedAfterFirst("static", n_frames=6, width=W, height=H, seed=3)
+    cfg = load_config("synthetic", ["tracking.coarse_iters=40", "mapping.init_iters=60", "mapping.iters=5"])
+    out = tmp_path / "run"
+    m = run_sequence(ds, GroundTruthSegmenter(), cfg, out, progress=False).metrics
+    row = {r["frame"]: r for r in m["images"]["per_frame"]}[5]
+    a, b = row["exposure"]
+    assert np.exp(a) + b / FakeSystem.GREY == pytest.approx(_DimmedAfterFirst.GAIN, abs=0.08), (a, b)
+    assert read_decisions(out / "decisions.jsonl").records[5]["exposure"] == pytest.approx([a, b])
+    assert row["psnr_static_depth_db"] > row["psnr_static_depth_without_exposure_db"] + 3.0, row

@@ -28,10 +28,10 @@ SHA = "0123456789abcdef0123456789abcdef01234567"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _run(ate: float, fps: float, *, decisions=None, motion=None, ok=True) -> dict:
+def _run(ate: float, fps: float, *, decisions=None, motion=None, ok=True, images=None) -> dict:
     return {"command": "gassidy run ...", "out_dir": "runs/x", "ok": ok, "error": None if ok else "boom",
             "returncode": 0 if ok else 1, "wall_s": 1.0, "frames": 30,
-            "trajectory": {"ate_rmse_cm": ate, "ate_std_cm": ate / 2}, "images": None, "decisions": decisions,
+            "trajectory": {"ate_rmse_cm": ate, "ate_std_cm": ate / 2}, "images": images, "decisions": decisions,
             "decisions_note": None if decisions else "no labels", "motion_labels": motion,
             "speed": {"fps": fps}, "flags": {}, "config": None}
 
@@ -41,6 +41,7 @@ MOTION = {"moving_people": {"pairs": 69, "share_excluded": 0.9130434782608695},
           "furniture": {"pairs": 38, "share_excluded": 0.10526315789473684},
           "ids_per_person": 1.5, "ids": {"person": {"ids": 6, "max_in_one_frame": 4}},
           "counts": {"pairs": 122, "labelled": 117}}
+IMAGES = {"psnr_static_depth_db": 23.75, "psnr_static_depth_without_exposure_db": 19.04}
 DECISIONS = {"frames": 30, "true_positives": 18, "false_positives": 6, "false_negatives": 3, "precision": 0.75,
              "recall": 0.8571428571428571, "objects": {}}
 
@@ -61,7 +62,7 @@ def _report(suite: str, name: str, *, ate: float = 8.05, dirty: bool | None = Fa
                        "reference": {"ate": {}, "map": {}, "others_ate_cm": {"DynaSLAM": 1.6}} if suite == "real"
                        else {},
                        "runs": {"gassidy": _run(ate, 0.51, decisions=DECISIONS, motion=MOTION if suite == "real"
-                                                else None),
+                                                else None, images=IMAGES),
                                 "baseline": _run(ate + 1, 0.84, motion="no decisions to score")}}],
         "total_wall_s": 123.4,
     }
@@ -107,6 +108,8 @@ def test_section_holds_commit_machine_calibration_date_command_and_the_scores():
             for line in body.splitlines() if line.startswith("| ") and "---" not in line}
     assert rows["ATE RMSE (cm)"] == ["8.05", "9.05"] and rows["ATE Std (cm)"] == ["4.03", "4.53"]
     assert rows["fps"] == ["0.510", "0.840"]
+    assert rows["PSNR dB, static pixels with depth: with the frame's exposure / the map's own colour"] == \
+        ["23.8 / 19.0", "—"]   # the baseline run here has no image scores
     assert rows["exclusions: precision / recall"] == ["0.75 / 0.86", "—"]   # the baseline run has none
     assert rows["exclusions: TP / FP / FN"] == ["18 / 6 / 3", "—"]
     assert rows["moving people excluded % (pairs)"] == ["91.3 (69)", "—"]

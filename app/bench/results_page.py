@@ -131,6 +131,11 @@ def _sequence_table(seq: Mapping[str, Any]) -> tuple[list[str], list[str]]:
     row("ATE RMSE (cm)", lambda r: fmt_number(_get(r, "trajectory", "ate_rmse_cm")))
     row("ATE Std (cm)", lambda r: fmt_number(_get(r, "trajectory", "ate_std_cm")))
     row("fps", lambda r: fmt_number(_get(r, "speed", "fps"), 3))
+    if any(isinstance(_get(runs[m], "images"), Mapping) for m in present):
+        row("PSNR dB, static pixels with depth: with the frame's exposure / the map's own colour", lambda r: (
+            f"{fmt_number(_get(r, 'images', 'psnr_static_depth_db'), 1)} / "
+            f"{fmt_number(_get(r, 'images', 'psnr_static_depth_without_exposure_db'), 1)}"
+            if isinstance(_get(r, "images"), Mapping) else "—"))
     notes = []
     if any(isinstance(_get(runs[m], "decisions"), Mapping) for m in present):
         row("exclusions: precision / recall", lambda r: (

@@ -109,6 +109,8 @@ class FrameProcessed:
     images: FrameImages | None = None
     params_changed: list[str] = field(default_factory=list)  # "section.key=value" applied from this frame
     threads: int = 0                 # OpenMP threads the tracker used (slam.threads)
+    exposure: tuple[float, float] = (0.0, 0.0)  # (log gain a, bias b) tracked for the frame: it shows
+                                     # exp(a) * the map's colour + b (tracking.exposure; else 0, 0)
 
 
 @dataclass

@@ -7,9 +7,10 @@ at the end; its parts work on their own too, so the viewer can keep a live table
   dataset's ground truth, SE(3) Umeyama, association within 0.02 s
   (:func:`gassidy_core.eval.compute_ate`): RMSE / std / mean / median / max in cm, pairs;
 - images (:class:`ImageMetrics`) — PSNR and SSIM of the map rendered at the estimated
-  pose against the input, every :data:`IMAGE_EVERY` frames, right after the frame is
-  processed (the map as it stood then), on all pixels and on *static* pixels; LPIPS when
-  the package and its weights are present, else null with the reason;
+  pose with the frame's estimated exposure against the input, every :data:`IMAGE_EVERY`
+  frames, right after the frame is processed (the map as it stood then), on all pixels and
+  on *static* pixels; LPIPS when the package and its weights are present, else null with
+  the reason; the static pixels with depth also without the exposure (the map's own colour);
 - decisions (:class:`DecisionMetrics`) — where ground-truth labels exist, per-frame and
   micro-averaged precision / recall of the ``excluded`` ids against the moving ids
   (:func:`gassidy_core.eval.score_frame` conventions), and per-object counts;
@@ -146,6 +147,8 @@ class ImageScores:
     static_fraction: float    # share of the pixels that count as static
     psnr_static_depth_db: float | None = None  # static pixels with valid observed depth
     ghost_fraction: float | None = None  # see ghost_fraction(); None without depth or render depth
+    exposure: tuple[float, float] = (0.0, 0.0)  # the (a, b) the render was shown with: exp(a) * colour + b
+    psnr_static_depth_without_exposure_db: float | None = None  # the same pixels, the map's own colour
 
 
 #: Rendered depth this far in front of the observed surface is a ghost (metres).
@@ -187,14 +190,24 @@ class ImageMetrics:
 
     def add(self, frame_index: int, rendered, observed, static_mask: np.ndarray | None = None,
             static_from: str = "excluded", valid_depth: np.ndarray | None = None,
-            ghosts: float | None = None) -> ImageScores:
-        """Score one frame. rendered: [H, W, 3] float in [0, 1] (numpy or torch) or uint8;
-        observed: the input [H, W, 3] (uint8); static_mask: bool [H, W] or None (= all);
-        valid_depth: bool [H, W] where the input has depth (None: not scored); ghosts: the
-        frame's :func:`ghost_fraction`, recorded as given."""
+            ghosts: float | None = None, exposure: tuple[float, float] = (0.0, 0.0)) -> ImageScores:
+        """Score one frame. rendered: [H, W, 3] float (numpy or torch), the map's own colour,
+        or uint8; observed: the input [H, W, 3] (uint8); static_mask: bool [H, W] or None (=
+        all); valid_depth: bool [H, W] where the input has depth (None: not scored); ghosts:
+        the frame's :func:`ghost_fraction`, recorded as given; exposure: the frame's tracked
+        (log gain a, bias b): every score but ``psnr_static_depth_without_exposure_db`` is of
+        ``exp(a) * rendered + b`` (clipped to [0, 1]), what the map predicts the camera saw
+        (the map's colours are the first frame's brightness; an auto-exposure camera's frames
+        differ from it by that affine change, which tracking estimates)."""
         if hasattr(rendered, "detach"):
             rendered = rendered.detach().cpu().numpy()
         rendered = np.asarray(rendered)
+        own_colour = rendered
+        a, b = float(exposure[0]), float(exposure[1])
+        if (a, b) != (0.0, 0.0):
+            if rendered.dtype == np.uint8:
+                rendered = rendered.astype(np.float64) / 255.0
+            rendered = np.clip(np.exp(a) * rendered.astype(np.float64) + b, 0.0, 1.0)
         observed = np.asarray(observed)
         h, w = rendered.shape[:2]
         if observed.shape[:2] != (h, w):  # a render at another resolution than the input
@@ -224,6 +237,9 @@ class ImageMetrics:
             static_fraction=float(static_mask.mean()) if static_mask is not None else 1.0,
             psnr_static_depth_db=psnr(rendered, observed, static_depth) if static_depth is not None else None,
             ghost_fraction=ghosts,
+            exposure=(a, b),
+            psnr_static_depth_without_exposure_db=(psnr(own_colour, observed, static_depth)
+                                                   if static_depth is not None else None),
         )
         self.rows.append(row)
         return row
@@ -240,6 +256,7 @@ class ImageMetrics:
             "lpips": _mean(r.lpips for r in rows),
             "lpips_note": self._lpips_note if rows else None,
             "psnr_static_depth_db": _mean(r.psnr_static_depth_db for r in rows),
+            "psnr_static_depth_without_exposure_db": _mean(r.psnr_static_depth_without_exposure_db for r in rows),
             "ghost_fraction": _mean(r.ghost_fraction for r in rows),
             "ghost_fraction_max": max((r.ghost_fraction for r in rows if r.ghost_fraction is not None), default=None),
             "per_frame": [asdict(r) for r in rows],
@@ -489,7 +506,8 @@ class RunMetrics:
         # a render without depth (a colour-only stand-in) has no ghost share to report
         ghosts = ghost_fraction(out.depth.detach().cpu().numpy(), out.alpha.detach().cpu().numpy(), depth, objects) \
             if getattr(out, "depth", None) is not None and getattr(out, "alpha", None) is not None else None
-        return self.images.add(event.frame, rendered, frame.rgb, mask, source, valid_depth=depth > 0, ghosts=ghosts)
+        return self.images.add(event.frame, rendered, frame.rgb, mask, source, valid_depth=depth > 0, ghosts=ghosts,
+                               exposure=event.exposure)
 
     def _motion_labels(self) -> dict[str, Any] | str:
         try:

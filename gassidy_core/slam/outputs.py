@@ -88,6 +88,7 @@ DECISION_KEYS = (
     "frame", "timestamp", "keyframe", "lambda", "theta", "objects", "timing_ms", "flags", "iterations",
     "params_changed",  # "section.key=value" changed during the run (viewer controls), applied from this frame
     "threads",         # OpenMP threads the tracker used for the frame (slam.threads)
+    "exposure",        # [a, b]: the frame is exp(a) * the map's colour + b (tracking.exposure)
 )  # fmt: skip
 #: The keys of every object in a line's ``objects`` list, in file order.
 OBJECT_KEYS = (
@@ -135,6 +136,7 @@ def decision_record(event: FrameProcessed) -> dict[str, Any]:
         "iterations": {"coarse": int(coarse), "fine": int(fine)},
         "params_changed": [str(c) for c in event.params_changed],
         "threads": int(event.threads),
+        "exposure": [float(v) for v in event.exposure],
     }
     return json_ready(record)
 

@@ -47,7 +47,7 @@ from gassidy_core.slam.events import (
     ObjectDecision,
 )
 from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
-from gassidy_core.slam.losses import adaptive_lambda
+from gassidy_core.slam.losses import adaptive_lambda, apply_exposure
 from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
 from gassidy_core.slam.map_worker import MappingResult, MapWorker
 from gassidy_core.slam.motion_model import predict_w2c, within_motion_cap
@@ -126,14 +126,17 @@ def _resize(image: np.ndarray, width: int, interpolation: int) -> np.ndarray:
     return cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=interpolation)
 
 
-def frame_thumbnails(rgb: np.ndarray, rendered: RenderOutput | None, id_image: np.ndarray, width: int) -> FrameImages:
-    """Small uint8 copies of the frame, its render and its object ids for a viewer."""
+def frame_thumbnails(rgb: np.ndarray, rendered: RenderOutput | None, id_image: np.ndarray, width: int,
+                     exposure: tuple[float, float] = (0.0, 0.0)) -> FrameImages:
+    """Small uint8 copies of the frame, its render (with the frame's ``exposure`` (a, b), so
+    it shows what the map predicts the camera saw) and its object ids for a viewer."""
     import cv2
 
     images = FrameImages(rgb=_resize(np.ascontiguousarray(rgb), width, cv2.INTER_AREA).copy(),
                          mask_ids=_resize((id_image % 256).astype(np.uint8), width, cv2.INTER_NEAREST).copy())
     if rendered is not None:
-        color = (rendered.color.detach().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        shown = apply_exposure(rendered.color.detach(), float(exposure[0]), float(exposure[1]))
+        color = (shown.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
         images.rendered = _resize(color, width, cv2.INTER_AREA)
         depth = rendered.depth.detach().numpy()
         valid = depth > 0
@@ -759,11 +762,12 @@ class SlamSystem:
             background_loss_flow=[float(v) for v in w.flows.flow(0)] if w.flows is not None else [],
             iterations=w.iters, timing_ms=timing, flags=w.flags, ate_cm_so_far=self._ate_cm,
             n_gaussians=len(self.gaussians), n_keyframes=self.n_keyframes, params_changed=list(params_changed),
-            threads=threads,
+            threads=threads, exposure=(float(self.exposure[0]), float(self.exposure[1])),
         )
         if self.thumbnail_width > 0:
             t0 = time.perf_counter()
-            event.images = frame_thumbnails(w.frame.rgb, w.last_render, w.id_image, self.thumbnail_width)
+            event.images = frame_thumbnails(w.frame.rgb, w.last_render, w.id_image, self.thumbnail_width,
+                                            event.exposure)
             timing["thumbnails"] = (time.perf_counter() - t0) * 1e3
         self.n_frames += 1
         self.bus.publish(event)
