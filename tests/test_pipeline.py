@@ -343,7 +343,10 @@ def test_a_stop_request_and_ctrl_c_end_the_run_cleanly(tmp_path, monkeypatch, ca
 
 def test_metrics_json_matches_independent_references(tmp_path):
     """Fake system with known outputs: ATE vs evo, PSNR in closed form for a constant grey
-    render, SSIM vs scikit-image, precision / recall by brute force, stage means exactly."""
+    render shown with each frame's tracked exposure (the map's colours are one reference
+    brightness; an auto-exposure camera's frame is exp(a) * that + b, clipped) and on
+    static pixels with depth also without it, SSIM vs scikit-image, precision / recall by
+    brute force, stage means exactly."""
     skimage_metrics = pytest.importorskip("skimage.metrics")
     n = 11
     ds = SyntheticDataset("walking", n_frames=n, width=W, height=H, seed=1)
@@ -352,9 +355,12 @@ def test_metrics_json_matches_independent_references(tmp_path):
     def exclude(k, obj_id):
         return (obj_id == 1 and k % 2 == 1) or (obj_id == 2 and k % 3 == 0)
 
+    def exposure(k):
+        return (0.0, 0.0) if k == 0 else (float(np.log(1.5)) if k == 5 else -0.4, 0.05 * (k == 10))
+
     out = tmp_path / "run"
     summary = run_sequence(ds, GroundTruthSegmenter(), fast_cfg(), out, progress=False,
-                           system_factory=fake_factory(exclude=exclude))
+                           system_factory=fake_factory(exclude=exclude, exposure=exposure))
     m = summary.metrics
     assert json.loads((out / "metrics.json").read_text())["metrics"]["trajectory"] == \
         pytest.approx(m["trajectory"])
@@ -373,15 +379,27 @@ def test_metrics_json_matches_independent_references(tmp_path):
         x = f.rgb / 255.0
         walker = f.extras["instance_ids"] == 1  # the walker moves in every frame (labels)
         assert set(ref.labels[f.stem]["moving"]) == {1}
-        assert r["psnr_db"] == pytest.approx(-10 * np.log10(np.mean((x - grey) ** 2)), abs=1e-9)
-        assert r["psnr_static_db"] == pytest.approx(-10 * np.log10(np.mean((x - grey)[~walker] ** 2)), abs=1e-9)
-        sk = skimage_metrics.structural_similarity(x, grey, data_range=1.0, channel_axis=2, gaussian_weights=True,
+        a, b = exposure(r["frame"])
+        shown = np.clip(np.exp(a) * grey + b, 0.0, 1.0)
+        static_depth = ~walker & (np.nan_to_num(f.depth_m) > 0)
+        assert r["exposure"] == pytest.approx([a, b])
+        assert r["psnr_db"] == pytest.approx(-10 * np.log10(np.mean((x - shown) ** 2)), abs=1e-9)
+        assert r["psnr_static_db"] == pytest.approx(-10 * np.log10(np.mean((x - shown)[~walker] ** 2)), abs=1e-9)
+        assert r["psnr_static_depth_db"] == pytest.approx(
+            -10 * np.log10(np.mean((x - shown)[static_depth] ** 2)), abs=1e-9)
+        assert r["psnr_static_depth_without_exposure_db"] == pytest.approx(
+            -10 * np.log10(np.mean((x - grey)[static_depth] ** 2)), abs=1e-9)
+        sk = skimage_metrics.structural_similarity(x, shown, data_range=1.0, channel_axis=2, gaussian_weights=True,
                                                    sigma=1.5, use_sample_covariance=False)
         assert r["ssim"] == pytest.approx(sk, abs=1e-6)
         assert r["static_from"] == "labels" and r["static_fraction"] == pytest.approx(1 - walker.mean())
     assert m["images"]["psnr_db"] == pytest.approx(np.mean([r["psnr_db"] for r in rows]))
 
+    # a gain of 1.5 shows grey as 0.75: another image than the map's own colour
+    assert rows[1]["psnr_static_depth_db"] != pytest.approx(rows[1]["psnr_static_depth_without_exposure_db"], abs=0.1)
+
     decisions = read_decisions(out / "decisions.jsonl").records
+    assert [rec["exposure"] for rec in decisions] == [pytest.approx(list(exposure(k))) for k in range(n)]
     tp, fp, fn = brute_force_precision_recall(decisions, ref.labels)
     assert tp > 0 and fp > 0 and fn > 0  # the rule above exercises every case
     dec = m["decisions"]
@@ -393,42 +411,6 @@ def test_metrics_json_matches_independent_references(tmp_path):
     assert coarse["total_ms"] == sum(range(n)) and coarse["mean_ms"] == pytest.approx((n - 1) / 2)
     assert m["speed"]["fps"] == pytest.approx(n / m["speed"]["wall_s"])
 
-
-
-def test_image_scores_show_the_render_with_each_frames_tracked_exposure(tmp_path):
-    """The map's colours are one reference brightness; an auto-exposure camera's frame is
-    exp(a) * that + b. Every image score is of the render so corrected (clipped to [0, 1]),
-    in closed form for the constant grey render, and the static pixels with depth are
-    also scored on the map's own colour; decisions.jsonl records (a, b)."""
-    n = 11
-    ds = SyntheticDataset("walking", n_frames=n, width=W, height=H, seed=1)
-    ref = generate_sequence("walking", n_frames=n, width=W, height=H, seed=1)
-
-    def exposure(k):
-        return (0.0, 0.0) if k == 0 else (float(np.log(1.5)) if k == 5 else -0.4, 0.05 * (k == 10))
-
-    out = tmp_path / "run"
-    m = run_sequence(ds, GroundTruthSegmenter(), fast_cfg(), out, progress=False,
-                     system_factory=fake_factory(exposure=exposure)).metrics
-    rows = m["images"]["per_frame"]
-    assert [r["frame"] for r in rows] == [0, 5, 10]
-    grey = np.full((H, W, 3), FakeSystem.GREY)
-    for r in rows:
-        f = ref.frames[r["frame"]]
-        x = f.rgb / 255.0
-        a, b = exposure(r["frame"])
-        shown = np.clip(np.exp(a) * grey + b, 0.0, 1.0)
-        static_depth = (f.extras["instance_ids"] != 1) & (np.nan_to_num(f.depth_m) > 0)
-        assert r["exposure"] == pytest.approx([a, b])
-        assert r["psnr_db"] == pytest.approx(-10 * np.log10(np.mean((x - shown) ** 2)), abs=1e-9)
-        assert r["psnr_static_depth_db"] == pytest.approx(
-            -10 * np.log10(np.mean((x - shown)[static_depth] ** 2)), abs=1e-9)
-        assert r["psnr_static_depth_without_exposure_db"] == pytest.approx(
-            -10 * np.log10(np.mean((x - grey)[static_depth] ** 2)), abs=1e-9)
-    # a gain of 1.5 makes grey 0.75: another image, so the two scores differ there
-    assert rows[1]["psnr_db"] != pytest.approx(rows[1]["psnr_static_depth_without_exposure_db"], abs=0.1)
-    lines = read_decisions(out / "decisions.jsonl").records
-    assert [rec["exposure"] for rec in lines] == [pytest.approx(list(exposure(k))) for k in range(n)]
 
 
 def test_a_viewer_subscribed_before_the_run_sees_each_frame_after_it_is_on_disk(tmp_path):
