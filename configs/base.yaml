@@ -35,6 +35,8 @@ tracking:
   depth_outlier_factor: 0.0  # >= 0; background pixels whose depth the map contradicts by more than this many
                          # times the frame's median disagreement lose their depth term (SplaTAM uses 10; 0 = none,
                          # the default: 10 cost fr1/rpy's static PSNR 3 dB, docs/experiments.md)
+  centre_prior: 0.0      # >= 0; opt-in: the last camera centre as a prior on the fine pose, per m^2 relative to
+                         # the fine loss's level, fused with its curvature (docs/experiments.md; 0 = off)
   pyramid_levels: 1      # >= 1; tracking pyramid levels, each half the size of the one above: the coarse
                          # phase (the loss flows) runs on the coarsest, the fine phase on the finest
 

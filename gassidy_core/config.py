@@ -345,6 +345,9 @@ class TrackingConfig(_Section):
     depth_outlier_factor: float = _field(
         0.0, "background pixels whose depth the map contradicts by more than this many times the frame's median "
         "disagreement lose their depth term in tracking (0 = none)", range=(0, None))
+    centre_prior: float = _field(
+        0.0, "opt-in: weight per m^2, relative to the fine loss's own level, of the last camera centre, fused "
+        "with the fine loss's curvature after the fine phase (0 = off)", range=(0, None))
     pyramid_levels: int = _field(
         1, "tracking image pyramid levels, each half the size of the one above: the coarse phase (the loss flows) "
         "runs on the coarsest, the fine phase on the finest (1 = both at resolution_scale)", range=(1, None))

@@ -588,6 +588,8 @@ class SlamSystem:
         tf = without_depth(w.tf, outliers)
         included = set(w.present) - w.excluded
         fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, included, coarse.exposure, coarse)
+        if cfg.tracking.centre_prior > 0:
+            fine = self.tracker.with_centre_prior(self.gaussians, fine, tf, included, self.poses_c2w[-1][:3, 3])
         w.timing["fine"] = fine.time_ms
         w.last_render = fine.last_render or coarse.last_render
         self._accept_pose(w, coarse, fine, tf,

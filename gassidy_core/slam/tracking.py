@@ -35,6 +35,7 @@ from gassidy_core.geometry import se3_exp_np
 from gassidy_core.render import RenderOutput, RenderSettings
 from gassidy_core.render.culling import ViewSubset, within_cull_margin
 from gassidy_core.slam.adam import Adam
+from gassidy_core.slam.centre_prior import fuse_centre_prior, loss_curvature
 from gassidy_core.slam.dynamics import LossFlows
 from gassidy_core.slam.losses import PixelSets, pixel_sets
 from gassidy_core.slam.pose_loss import pose_loss
@@ -278,14 +279,30 @@ class Tracker:
             )
         return res, flows
 
+    def _fine_weights(self, frame: TrackingFrame, included_ids: set[int]) -> np.ndarray:
+        used = np.array([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
+        return used * fine_weights(frame.sets, self.cfg.object_weight)
+
     def fine(self, gmap: GaussianMap, T_start: Tensor, frame: TrackingFrame, included_ids: set[int],
              exposure: tuple[float, float] = (0.0, 0.0), coarse: PhaseResult | None = None) -> PhaseResult:
         """``L_B + sum_{j included} L_O(j)`` until it has made no new minimum for
         ``fine_patience`` iterations; the pose of its minimum. With
         ``tracking.fine_warm_start``, Adam goes on from ``coarse``'s moments."""
-        used = np.array([1.0] + [1.0 if oid in included_ids else 0.0 for oid in frame.object_ids])
-        weights = used * fine_weights(frame.sets, self.cfg.object_weight)
+        weights = self._fine_weights(frame, included_ids)
         return self._optimise(gmap, T_start, frame, weights, self.cfg.fine_max_iters,
                               patience=self.cfg.fine_patience,
                               lr_decay=self.cfg.fine_lr_decay, exposure=exposure, lr_scale=self.cfg.fine_lr_scale,
                               warm=coarse.optimizer if (self.cfg.fine_warm_start and coarse is not None) else None)
+
+    def with_centre_prior(self, gmap: GaussianMap, fine: PhaseResult, frame: TrackingFrame, included_ids: set[int],
+                          centre_prev: np.ndarray) -> PhaseResult:
+        """``fine`` with its pose fused with the last camera centre ``centre_prev`` (world,
+        [3]) by the fine loss's own curvature (``tracking.centre_prior``;
+        :mod:`gassidy_core.slam.centre_prior`); its render stays the fine phase's."""
+        t0 = time.perf_counter()
+        T = fine.T_w2c.to(torch.float64).numpy()
+        _, objective = self._objective(gmap, T, frame)
+        H, level = loss_curvature(objective, T, self._fine_weights(frame, included_ids), fine.exposure)
+        step = fuse_centre_prior(T, H, level, centre_prev, self.cfg.centre_prior)
+        return replace(fine, T_w2c=torch.from_numpy(step.T_w2c),
+                       time_ms=fine.time_ms + (time.perf_counter() - t0) * 1e3)
