@@ -45,6 +45,7 @@ from gassidy_core.eval.trajectory import Trajectory as EvalTrajectory
 from gassidy_core.eval.trajectory import compute_ate
 from gassidy_core.segmentation.base import Instance
 from gassidy_core.slam.events import FrameProcessed
+from gassidy_core.slam.losses import apply_exposure
 
 __all__ = [
     "IMAGE_EVERY", "ImageScores", "ImageMetrics", "DecisionMetrics", "ExclusionByClass", "MotionLabelMetrics",
@@ -205,9 +206,8 @@ class ImageMetrics:
         own_colour = rendered
         a, b = float(exposure[0]), float(exposure[1])
         if (a, b) != (0.0, 0.0):
-            if rendered.dtype == np.uint8:
-                rendered = rendered.astype(np.float64) / 255.0
-            rendered = np.clip(np.exp(a) * rendered.astype(np.float64) + b, 0.0, 1.0)
+            scale = 255.0 if rendered.dtype == np.uint8 else 1.0
+            rendered = np.clip(apply_exposure(rendered.astype(np.float64) / scale, a, b), 0.0, 1.0)
         observed = np.asarray(observed)
         h, w = rendered.shape[:2]
         if observed.shape[:2] != (h, w):  # a render at another resolution than the input
