@@ -394,6 +394,11 @@ def test_metrics_json_matches_independent_references(tmp_path):
         assert r["ssim"] == pytest.approx(sk, abs=1e-6)
         assert r["static_from"] == "labels" and r["static_fraction"] == pytest.approx(1 - walker.mean())
     assert m["images"]["psnr_db"] == pytest.approx(np.mean([r["psnr_db"] for r in rows]))
+    # only frame 0 is a keyframe here: the split means are its score and the mean of the others'
+    assert [r["keyframe"] for r in rows] == [True, False, False]
+    assert m["images"]["psnr_static_depth_db_keyframes"] == pytest.approx(rows[0]["psnr_static_depth_db"])
+    assert m["images"]["psnr_static_depth_db_other_frames"] == pytest.approx(
+        (rows[1]["psnr_static_depth_db"] + rows[2]["psnr_static_depth_db"]) / 2)
 
     # a gain of 1.5 shows grey as 0.75: another image than the map's own colour
     assert rows[1]["psnr_static_depth_db"] != pytest.approx(rows[1]["psnr_static_depth_without_exposure_db"], abs=0.1)

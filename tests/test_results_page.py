@@ -41,7 +41,8 @@ MOTION = {"moving_people": {"pairs": 69, "share_excluded": 0.9130434782608695},
           "furniture": {"pairs": 38, "share_excluded": 0.10526315789473684},
           "ids_per_person": 1.5, "ids": {"person": {"ids": 6, "max_in_one_frame": 4}},
           "counts": {"pairs": 122, "labelled": 117}}
-IMAGES = {"psnr_static_depth_db": 23.75, "psnr_static_depth_without_exposure_db": 19.04}
+IMAGES = {"psnr_static_depth_db": 23.75, "psnr_static_depth_without_exposure_db": 19.04,
+          "psnr_static_depth_db_keyframes": 27.96, "psnr_static_depth_db_other_frames": 21.04}
 DECISIONS = {"frames": 30, "true_positives": 18, "false_positives": 6, "false_negatives": 3, "precision": 0.75,
              "recall": 0.8571428571428571, "objects": {}}
 
@@ -110,6 +111,8 @@ def test_section_holds_commit_machine_calibration_date_command_and_the_scores():
     assert rows["fps"] == ["0.510", "0.840"]
     assert rows["PSNR dB, static pixels with depth: with the frame's exposure / the map's own colour"] == \
         ["23.8 / 19.0", "—"]   # the baseline run here has no image scores
+    assert rows["… of that: keyframes (scored after the map was fitted to them) / the other frames"] == \
+        ["28.0 / 21.0", "—"]
     assert rows["exclusions: precision / recall"] == ["0.75 / 0.86", "—"]   # the baseline run has none
     assert rows["exclusions: TP / FP / FN"] == ["18 / 6 / 3", "—"]
     assert rows["moving people excluded % (pairs)"] == ["91.3 (69)", "—"]

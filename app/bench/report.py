@@ -172,11 +172,14 @@ def _map_table(seqs: Sequence[Mapping[str, Any]]) -> list[str]:
             rows.append([f"`{s['sequence']}`", mode, fmt_number(_get(im, "psnr_db")), fmt_number(_get(im, "psnr_static_db")),
                          fmt_number(_get(im, "psnr_static_depth_db")),
                          fmt_number(_get(im, "psnr_static_depth_without_exposure_db")),
+                         f"{fmt_number(_get(im, 'psnr_static_depth_db_keyframes'))} / "
+                         f"{fmt_number(_get(im, 'psnr_static_depth_db_other_frames'))}",
                          fmt_number(_get(im, "ssim"), 3), fmt_number(_get(im, "ssim_static"), 3), fmt_number(_get(im, "lpips"), 3),
                          fmt_number(100 * ghosts if ghosts is not None else None, 2),
                          str(_get(im, "frames") or "—"), ref_txt if mode == "gassidy" else ""])
     return _table(["sequence", "mode", "PSNR dB (all)", "PSNR dB (static)", "PSNR dB (static, with depth)",
                    "PSNR dB (static, with depth, the map's own colour)",
+                   "PSNR dB (static, with depth): keyframes / other frames",
                    "SSIM (all)", "SSIM (static)", "LPIPS", "ghost pixels %",
                    "frames scored", "paper Gassidy PSNR / SSIM / LPIPS"], rows, right_from=2)
 

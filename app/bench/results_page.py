@@ -136,6 +136,10 @@ def _sequence_table(seq: Mapping[str, Any]) -> tuple[list[str], list[str]]:
             f"{fmt_number(_get(r, 'images', 'psnr_static_depth_db'), 1)} / "
             f"{fmt_number(_get(r, 'images', 'psnr_static_depth_without_exposure_db'), 1)}"
             if isinstance(_get(r, "images"), Mapping) else "—"))
+        row("… of that: keyframes (scored after the map was fitted to them) / the other frames", lambda r: (
+            f"{fmt_number(_get(r, 'images', 'psnr_static_depth_db_keyframes'), 1)} / "
+            f"{fmt_number(_get(r, 'images', 'psnr_static_depth_db_other_frames'), 1)}"
+            if isinstance(_get(r, "images"), Mapping) else "—"))
     notes = []
     if any(isinstance(_get(runs[m], "decisions"), Mapping) for m in present):
         row("exclusions: precision / recall", lambda r: (

@@ -10,7 +10,9 @@ at the end; its parts work on their own too, so the viewer can keep a live table
   pose with the frame's estimated exposure against the input, every :data:`IMAGE_EVERY`
   frames, right after the frame is processed (the map as it stood then), on all pixels and
   on *static* pixels; LPIPS when the package and its weights are present, else null with
-  the reason; the static pixels with depth also without the exposure (the map's own colour);
+  the reason; the static pixels with depth also without the exposure (the map's own colour)
+  and averaged apart over keyframes (scored after the map was fitted to them) and the other
+  frames (views the map was never fitted to);
 - decisions (:class:`DecisionMetrics`) — where ground-truth labels exist, per-frame and
   micro-averaged precision / recall of the ``excluded`` ids against the moving ids
   (:func:`gassidy_core.eval.score_frame` conventions), and per-object counts;
@@ -150,6 +152,7 @@ class ImageScores:
     ghost_fraction: float | None = None  # see ghost_fraction(); None without depth or render depth
     exposure: tuple[float, float] = (0.0, 0.0)  # the (a, b) the render was shown with: exp(a) * colour + b
     psnr_static_depth_without_exposure_db: float | None = None  # the same pixels, the map's own colour
+    keyframe: bool | None = None  # the frame is a keyframe: the map was fitted to it before it was scored
 
 
 #: Rendered depth this far in front of the observed surface is a ghost (metres).
@@ -191,7 +194,8 @@ class ImageMetrics:
 
     def add(self, frame_index: int, rendered, observed, static_mask: np.ndarray | None = None,
             static_from: str = "excluded", valid_depth: np.ndarray | None = None,
-            ghosts: float | None = None, exposure: tuple[float, float] = (0.0, 0.0)) -> ImageScores:
+            ghosts: float | None = None, exposure: tuple[float, float] = (0.0, 0.0),
+            keyframe: bool | None = None) -> ImageScores:
         """Score one frame. rendered: [H, W, 3] float (numpy or torch), the map's own colour,
         or uint8; observed: the input [H, W, 3] (uint8); static_mask: bool [H, W] or None (=
         all); valid_depth: bool [H, W] where the input has depth (None: not scored); ghosts:
@@ -199,7 +203,8 @@ class ImageMetrics:
         (log gain a, bias b): every score but ``psnr_static_depth_without_exposure_db`` is of
         ``exp(a) * rendered + b`` (clipped to [0, 1]), what the map predicts the camera saw
         (the map's colours are the first frame's brightness; an auto-exposure camera's frames
-        differ from it by that affine change, which tracking estimates)."""
+        differ from it by that affine change, which tracking estimates); keyframe: whether the
+        frame is a keyframe (recorded, and the summary's means split by it)."""
         if hasattr(rendered, "detach"):
             rendered = rendered.detach().cpu().numpy()
         rendered = np.asarray(rendered)
@@ -240,6 +245,7 @@ class ImageMetrics:
             exposure=(a, b),
             psnr_static_depth_without_exposure_db=(psnr(own_colour, observed, static_depth)
                                                    if static_depth is not None else None),
+            keyframe=None if keyframe is None else bool(keyframe),
         )
         self.rows.append(row)
         return row
@@ -257,6 +263,10 @@ class ImageMetrics:
             "lpips_note": self._lpips_note if rows else None,
             "psnr_static_depth_db": _mean(r.psnr_static_depth_db for r in rows),
             "psnr_static_depth_without_exposure_db": _mean(r.psnr_static_depth_without_exposure_db for r in rows),
+            # a keyframe is scored after the map was fitted to it, another frame is a view the map
+            # was never fitted to: which of the scored frames are keyframes moves the mean above
+            "psnr_static_depth_db_keyframes": _mean(r.psnr_static_depth_db for r in rows if r.keyframe is True),
+            "psnr_static_depth_db_other_frames": _mean(r.psnr_static_depth_db for r in rows if r.keyframe is False),
             "ghost_fraction": _mean(r.ghost_fraction for r in rows),
             "ghost_fraction_max": max((r.ghost_fraction for r in rows if r.ghost_fraction is not None), default=None),
             "per_frame": [asdict(r) for r in rows],
@@ -507,7 +517,7 @@ class RunMetrics:
         ghosts = ghost_fraction(out.depth.detach().cpu().numpy(), out.alpha.detach().cpu().numpy(), depth, objects) \
             if getattr(out, "depth", None) is not None and getattr(out, "alpha", None) is not None else None
         return self.images.add(event.frame, rendered, frame.rgb, mask, source, valid_depth=depth > 0, ghosts=ghosts,
-                               exposure=event.exposure)
+                               exposure=event.exposure, keyframe=event.keyframe)
 
     def _motion_labels(self) -> dict[str, Any] | str:
         try:
