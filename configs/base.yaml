@@ -107,6 +107,8 @@ mapping:
                          # frame's density of Gaussians on the observed surface (bounded map); 0 = no limit
   init_fill: true        # after the first frame's fit, seed it again where its own map leaves it unexplained and
                          # not crowded (the keyframe rule, grid offset by half a step), and fit again; false = once
+  fill_frames: false     # between keyframes, seed a tracked frame's pixels with depth, of no object, where the map
+                         # renders nothing (unfitted until a keyframe's mapping sees them); false = keyframes only
   probation_downsample: 0  # >= 0; as downsample_first, for the probation copies of excluded objects;
                          # 0 = downsample_first (the first frame's density)
   reseed_excluded: true  # re-seed excluded objects at keyframes as probation Gaussians, so a stopped

@@ -495,6 +495,11 @@ class MappingConfig(_Section):
         "false = the first frame seeded once, as the paper reads (docs/design.md §3; the first keyframe then "
         "doubles the map)",
     )
+    fill_frames: bool = _field(
+        False, "between keyframes, seed each tracked frame's pixels with depth that no object covers and the "
+        "map renders nothing at (opacity below 0.5), not max_density-crowded, at the first frame's density, "
+        "unfitted until a keyframe's mapping sees them; false = only keyframes add Gaussians",
+    )
     probation_downsample: int = _field(
         0, "keep one in this many pixels of a 640x480 frame (scaled like downsample_first) when re-seeding "
         "an excluded object as probation Gaussians; 0 = downsample_first (the first frame's density)",

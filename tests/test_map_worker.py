@@ -21,8 +21,8 @@ from gassidy_core.data.synthetic import generate_sequence
 from gassidy_core.gaussians import GaussianMap
 from gassidy_core.slam.events import EventBus, FrameProcessed, KeyframeAdded
 from gassidy_core.slam.map_worker import MapWorker
-from gassidy_core.slam.mapping import Keyframe, MappingStats
-from gassidy_core.slam.system import SlamSystem
+from gassidy_core.slam.mapping import UNFITTED_KEYFRAME, Keyframe, MappingStats
+from gassidy_core.slam.system import UNUSABLE_ID, SlamSystem
 from gassidy_core.slam.threads import CpuShare, ThreadBudget
 
 # Keyframes often (every 3rd frame at most), so the short run maps several.
@@ -74,6 +74,48 @@ def test_threaded_with_join_after_one_frame_is_the_sequential_pipeline(walking):
     handed = [e.frame for e in frames if "mapping_handoff" in e.timing_ms]
     assert handed == [f for f, _, _ in kf(ev_thr)[1:]]
     assert all("mapping" not in e.timing_ms for e in frames[1:])
+
+
+def test_frames_between_keyframes_fill_the_map_alike_threaded_and_inline(walking):
+    sets = ["mapping.fill_frames=true"]
+    seq, ev_seq = run(walking, sets + ["mapping.threaded=false"])
+    thr, _ = run(walking, sets + ["mapping.threaded=true", "mapping.join_frames=1"])
+    (ps, ms), (pt, mt) = _state(seq), _state(thr)
+    assert np.array_equal(ps, pt) and np.array_equal(ms, mt)
+    # Inline, a frame that is no keyframe changes the map only by what it fills in.
+    frames = [e for e in ev_seq if isinstance(e, FrameProcessed)]
+    grown = [b.frame for a, b in zip(frames, frames[1:]) if not b.keyframe and b.n_gaussians > a.n_gaussians]
+    assert grown, "no frame between keyframes filled anything in"
+    assert all("fill" in e.timing_ms for e in frames if not e.keyframe and e.frame > 0)
+
+
+def test_unfitted_fill_is_kept_out_of_tracking_until_a_keyframe_job_fits_it(walking):
+    cfg = load_config("synthetic", SETTINGS + ["mapping.threaded=false", "mapping.fill_frames=true"])
+    system = SlamSystem(cfg, walking[0].intrinsics)
+    system.process(walking[0], walking[0].extras["instances"])
+    T = torch.linalg.inv(torch.as_tensor(system.poses_c2w[0]))
+    # A screen of Gaussians 0.5 m in front of the camera over the image's left half.
+    k = walking[0].intrinsics
+    u, v = torch.meshgrid(torch.arange(0, W // 2, 2.0), torch.arange(0, H, 2.0), indexing="xy")
+    z = torch.full_like(u, 0.5)
+    cam = torch.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], -1).reshape(-1, 3)
+    c2w = torch.as_tensor(system.poses_c2w[0], dtype=torch.float32)
+    screen = GaussianMap.from_points(cam @ c2w[:3, :3].T + c2w[:3, 3], torch.full((len(cam), 3), 0.5),
+                                     torch.full((len(cam),), 0.01), 0, keyframe_id=UNFITTED_KEYFRAME)
+    ids = np.zeros((H, W), dtype=np.int32)
+    before, _ = system._mask_unusable(ids, set(), T)
+    system.gaussians.add(screen)
+    masked, _ = system._mask_unusable(ids, set(), T)
+    assert (masked[:, 2:W // 2 - 2] == UNUSABLE_ID).mean() > 0.9 > (before[:, 2:W // 2 - 2] == UNUSABLE_ID).mean()
+    assert np.array_equal(masked[:, W // 2 + 2:], before[:, W // 2 + 2:])   # the map's own pixels: as before
+    # the next keyframe's job takes the unfitted Gaussians as its own: tracking uses them from then on
+    frame = walking[1]
+    kf = Keyframe(1, frame.index, torch.as_tensor(frame.rgb, dtype=torch.float32) / 255,
+                  torch.as_tensor(frame.depth_m), torch.zeros(H, W, dtype=torch.int64), T.to(torch.float32), 0.9)
+    system.mapper.add_keyframe(system.gaussians, kf, set())
+    assert not bool((system.gaussians.keyframe_ids == UNFITTED_KEYFRAME).any())
+    masked, _ = system._mask_unusable(ids, set(), T)
+    assert (masked[:, 2:W // 2 - 2] == UNUSABLE_ID).mean() < 0.1   # the opaque screen covers the left half
 
 
 def test_the_last_keyframe_is_in_the_final_map(walking):
@@ -130,6 +172,41 @@ def test_edits_prune_what_the_tracker_saw_in_the_master_and_in_the_copy_taken():
         result = worker.take(wait=True)
         assert mapper.seen == [[0, 5, 5], [0, 7]]   # job 1 started from the master without object 5
         assert sorted(result.gmap.object_ids.tolist()) == [0, 7, 7]
+    finally:
+        worker.close()
+
+
+class _UidRecordingMapper(_RecordingMapper):
+    def add_keyframe(self, gmap, kf, excluded):
+        self.uids_seen = dict(zip(gmap.uids.tolist(), gmap.object_ids.tolist()))
+        return super().add_keyframe(gmap, kf, excluded)
+
+
+def test_gaussians_the_tracker_seeds_reach_the_master_and_the_copy_taken_with_the_same_uids():
+    mapper = _UidRecordingMapper()
+    tracker = _map_of([0, 0])
+    worker = MapWorker(mapper, tracker.clone(), threaded=True)
+    try:
+        worker.submit(_kf(0, 1), set(), None, None)
+        fill = _map_of([3])            # seeded between keyframes while job 0 runs
+        tracker.add(fill)
+        worker.edit_add(fill)
+        worker.edit_add(GaussianMap.empty())   # nothing to add: no edit
+        result = worker.take(wait=True)
+        tracker = result.gmap
+        assert sorted(tracker.object_ids.tolist()) == [0, 0, 3, 7]   # kept on the copy job 0 made
+        fill = _map_of([4])            # seeded while no job runs
+        tracker.add(fill)
+        worker.edit_add(fill)
+        worker.submit(_kf(1, 4), set(), None, None)
+        # Issued while job 1 runs: removes the first filled Gaussian by the uid the tracker knows.
+        worker.edit_prune(tracker.uids[tracker.select_objects({3})])
+        result = worker.take(wait=True)
+        assert mapper.seen == [[0, 0], [0, 0, 3, 4, 7]]   # job 1 started from a master holding both
+        # the master gave each the uid the tracker's copy had given it, so uid edits name the same Gaussian
+        tracker_uids = dict(zip(tracker.uids.tolist(), tracker.object_ids.tolist()))
+        assert {u: o for u, o in mapper.uids_seen.items()} == tracker_uids
+        assert sorted(result.gmap.object_ids.tolist()) == [0, 0, 4, 7, 7]
     finally:
         worker.close()
 

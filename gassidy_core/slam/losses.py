@@ -396,3 +396,11 @@ def apply_exposure(color: Tensor, a: Tensor | float, b: Tensor | float) -> Tenso
         return color
     gain = a.exp() if isinstance(a, Tensor) else float(np.exp(a))
     return color * gain + b
+
+
+def remove_exposure(color: Tensor, a: float, b: float) -> Tensor:
+    """The inverse of :func:`apply_exposure`: an image the camera took at exposure (a, b)
+    in the map's own brightness, ``(color - b) * exp(-a)``."""
+    if a == 0.0 and b == 0.0:
+        return color
+    return (color - b) * float(np.exp(-a))

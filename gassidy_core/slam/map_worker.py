@@ -17,13 +17,15 @@ saw and judged: they reach the master before the next job, and the tracker re-ap
 those issued after a job was submitted to that job's copy when it takes it. The Gaussians
 that job added are not touched: nobody has judged them yet. (Pruning by object id instead
 removed a stopped box's fresh probation copy on arrival, judged on the stale copy the
-tracker still had, so the box could never come back.)
+tracker still had, so the box could never come back.) Gaussians the tracker seeds between
+keyframes (``mapping.fill_frames``) travel the same way, in the order issued: into the
+master before the next job, and onto the copy of a job that was running when they were
+issued, so the tracker keeps them when it takes that copy.
 """
 from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 
 import torch
@@ -52,16 +54,20 @@ class _Job:
     job: int
     keyframe: Keyframe
     excluded: set[int]
-    edits: list[Tensor]
+    edits: list[Tensor | GaussianMap]
     mapping_cfg: MappingConfig
     loss_cfg: LossConfig
 
 
-def apply_prune_edits(gmap: GaussianMap, edits: list[Tensor]) -> int:
-    """Remove the Gaussians with each edit's uids (those still there); returns how many went."""
+def apply_map_edits(gmap: GaussianMap, edits: list[Tensor | GaussianMap]) -> int:
+    """Apply the edits in order: uids [K] int64 remove the Gaussians with those uids (those
+    still there), a GaussianMap is appended; returns how many were removed."""
     removed = 0
-    for uids in edits:
-        mask = torch.isin(gmap.uids, uids)
+    for edit in edits:
+        if isinstance(edit, GaussianMap):
+            gmap.add(edit)
+            continue
+        mask = torch.isin(gmap.uids, edit)
         if bool(mask.any()):
             removed += gmap.prune(mask)
     return removed
@@ -85,7 +91,7 @@ class MapWorker:
         self.waiting_threads = int(waiting_threads) or self.team_threads
         self._tracker_waiting = False
         self.n_submitted = 0
-        self._edits: list[tuple[int, Tensor]] = []  # (jobs submitted when issued, uids)
+        self._edits: list[tuple[int, Tensor | GaussianMap]] = []  # (jobs submitted when issued, uids or new)
         self._cond = threading.Condition()
         self._pending: _Job | None = None      # submitted, not yet finished
         self._done: MappingResult | None = None  # finished, not yet taken
@@ -120,7 +126,19 @@ class MapWorker:
             with self._cond:
                 self._edits.append((self.n_submitted, uids))
         else:
-            apply_prune_edits(self.master, [uids])
+            apply_map_edits(self.master, [uids])
+
+    def edit_add(self, new: GaussianMap) -> None:
+        """Append these Gaussians (seeded by the tracker) to the master before the next job;
+        inline, at once (the tracker's map is the master). Threaded, the caller adds them
+        to its own copy too."""
+        if not len(new):
+            return
+        if self.threaded:
+            with self._cond:
+                self._edits.append((self.n_submitted, new.clone()))
+        else:
+            self.master.add(new)
 
     def submit(self, kf: Keyframe, excluded: set[int], mapping_cfg: MappingConfig,
                loss_cfg: LossConfig) -> MappingResult | None:
@@ -136,7 +154,7 @@ class MapWorker:
         with self._cond:
             if self._pending is not None or self._done is not None:
                 raise RuntimeError("a mapping job is still running; take its result first")
-            edits = [ids for issued, ids in self._edits if issued == job]
+            edits = [edit for issued, edit in self._edits if issued == job]
             self._pending = _Job(job, kf, set(excluded), edits, mapping_cfg, loss_cfg)
             self._cond.notify_all()
         return None
@@ -155,11 +173,11 @@ class MapWorker:
             self._tracker_waiting = False
             result, self._done = self._done, None
             if result is not None:
-                self._edits = [(issued, uids) for issued, uids in self._edits if issued > result.job]
-                later = [uids for _, uids in self._edits]
+                self._edits = [(issued, edit) for issued, edit in self._edits if issued > result.job]
+                later = [edit for _, edit in self._edits]
         self.raise_error()
         if result is not None:
-            apply_prune_edits(result.gmap, later)
+            apply_map_edits(result.gmap, later)
         return result
 
     def wait_idle(self) -> MappingResult | None:
@@ -203,7 +221,7 @@ class MapWorker:
                     return
                 job = self._pending
             try:
-                apply_prune_edits(self.master, job.edits)
+                apply_map_edits(self.master, job.edits)
                 self.mapper.cfg, self.mapper.loss_cfg = job.mapping_cfg, job.loss_cfg
                 stats = self.mapper.add_keyframe(self.master, job.keyframe, job.excluded)
                 result = MappingResult(job.job, job.keyframe, stats, self.master.clone())

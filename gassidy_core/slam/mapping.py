@@ -59,6 +59,10 @@ EXPLAINED_DEPTH_FRAC = 0.05
 # during a fit: 2 cm and no rotation. (Adam moves a mean by at most lr_means per iteration;
 # one that drifts into the view from further out is fitted by the next job that sees it.)
 MAP_VIEW_TRANSLATION_M = 0.02
+#: ``keyframe_ids`` of the Gaussians a tracked frame seeds between keyframes
+#: (``mapping.fill_frames``) until a keyframe's mapping job fits them: tracking does not
+#: use them before then (an unfitted seed at a person's unmasked edge would steer it).
+UNFITTED_KEYFRAME = -1
 #: The probation fit renders only the Gaussians that can draw in the fitted objects' pixel
 #: boxes (the same fit, bit for bit); set False to render every one in view (the tests
 #: compare the two).
@@ -108,7 +112,8 @@ class Mapper:
 
     # ------------------------------------------------------------------ seeding
 
-    def seed_gaussians(self, kf: Keyframe, factor: int, candidates: Tensor, half_step: bool = False) -> GaussianMap:
+    def seed_gaussians(self, kf: Keyframe, factor: int, candidates: Tensor, half_step: bool = False,
+                       grid_key: int | None = None) -> GaussianMap:
         """Gaussians at about 1/``factor`` of the candidate pixels (at least one), with
         ``factor`` meant for a 640x480 frame: at a smaller processing resolution the
         effective factor shrinks with the pixel count, so the map gets the paper's density.
@@ -120,13 +125,14 @@ class Mapper:
         candidates: Tensor  # [H, W] bool
         half_step           # the keyframe's grid shifted by half a step both ways (between its
                             # points: the first frame's second pass); none where the step is 1
+        grid_key            # what picks the grid's random offset (default: the keyframe's index)
         """
         intr = self.intrinsics
         factor, step = self._grid(factor)
         h, w = candidates.shape
         if not bool(candidates.any()):
             return GaussianMap.empty()
-        g = torch.Generator().manual_seed(self.seed * 1_000_003 + kf.index)
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + (kf.index if grid_key is None else grid_key))
         oy, ox = (int(v) for v in torch.randint(step, (2,), generator=g))
         if half_step:
             if step < 2:   # the grid holds every pixel: there is none between its points
@@ -194,6 +200,20 @@ class Mapper:
         """[H, W] bool: the ``candidates`` a keyframe seeds at the first frame's density: those
         the map does not explain and whose cell is not yet crowded (``mapping.max_density``)."""
         return self.unexplained(gmap, kf, candidates) & ~self.crowded(gmap, kf)
+
+    def seed_uncovered(self, gmap: GaussianMap, frame: Keyframe, uncovered: Tensor) -> GaussianMap:
+        """Gaussians for a tracked frame between keyframes (``mapping.fill_frames``): at the
+        first frame's density on its ``uncovered`` pixels ([H, W] bool) whose cell is not yet
+        crowded, unfitted (``keyframe_ids`` = :data:`UNFITTED_KEYFRAME`; the next keyframe's
+        job fits them and takes them as its own). ``frame``: the frame as a
+        :class:`Keyframe` whose ``rgb`` is in the map's brightness; the grid's offset is drawn
+        from its frame index."""
+        todo = uncovered & ~self.crowded(gmap, frame)
+        if not bool(todo.any()):
+            return GaussianMap.empty()
+        new = self.seed_gaussians(frame, self.cfg.downsample_first, todo, grid_key=frame.frame)
+        new.keyframe_ids.fill_(UNFITTED_KEYFRAME)
+        return new
 
     def _pixels_of_means(self, gmap: GaussianMap, kf: Keyframe) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(u, v, z, inside), each [N]: the pixel each Gaussian's mean projects to (rounded),
@@ -386,6 +406,7 @@ class Mapper:
     def add_keyframe(self, gmap: GaussianMap, kf: Keyframe, excluded_now: set[int]) -> MappingStats:
         """Prune excluded objects, add new Gaussians, optimise the window (docs/design.md §5)."""
         t0 = time.perf_counter()
+        gmap.keyframe_ids[gmap.keyframe_ids == UNFITTED_KEYFRAME] = kf.index   # fitted from this job on
         n_dyn = gmap.prune(gmap.select_objects(excluded_now)) if excluded_now else 0
         n_carved = self.carve_free_space(gmap, kf)
         # docs/design.md §5: Gaussians from the keyframe's valid, non-dynamic pixels (1 in

@@ -47,8 +47,8 @@ from gassidy_core.slam.events import (
     ObjectDecision,
 )
 from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
-from gassidy_core.slam.losses import adaptive_lambda, apply_exposure
-from gassidy_core.slam.mapping import Keyframe, Mapper, MappingStats
+from gassidy_core.slam.losses import adaptive_lambda, apply_exposure, remove_exposure
+from gassidy_core.slam.mapping import UNFITTED_KEYFRAME, Keyframe, Mapper, MappingStats
 from gassidy_core.slam.map_worker import MappingResult, MapWorker
 from gassidy_core.slam.motion_model import predict_w2c, within_motion_cap
 from gassidy_core.slam.threads import ThreadBudget, set_thread_team, thread_team, usable_cores
@@ -343,13 +343,16 @@ class SlamSystem:
           about the pose (MonoGS weights its photometric term by opacity likewise);
         - ghosts: an object judged dynamic keeps its Gaussians until the next keyframe
           prunes them; until then they draw it where it used to be, over background it
-          no longer hides.
+          no longer hides;
+        - unfitted: drawn by Gaussians a frame seeded between keyframes that no mapping job
+          has fitted yet (``mapping.fill_frames``).
         """
         if not len(self.gaussians):
             return id_image, None
         g = self.gaussians
         sel = g.select_objects(excluded) if excluded else torch.zeros(len(g), dtype=torch.bool)
-        indicator = sel.to(g.colors.dtype)[:, None].expand(-1, 3).contiguous()
+        unfitted = g.keyframe_ids == UNFITTED_KEYFRAME
+        indicator = torch.stack([sel, unfitted, sel], 1).to(g.colors.dtype)
         with torch.no_grad():
             view = ViewSubset(g, T_w2c.to(torch.float32), self.intrinsics)
             means, quats, log_scales, _, opacity_logits = view.params
@@ -357,6 +360,7 @@ class SlamSystem:
                          self.intrinsics, self.render_settings)
         unusable = (out.alpha < UNCOVERED_ALPHA).numpy()
         unusable |= (out.color[..., 0] > GHOST_ALPHA).numpy() & (id_image == 0)
+        unusable |= (out.color[..., 1] > GHOST_ALPHA).numpy()
         outliers = None
         factor = self.cfg.tracking.depth_outlier_factor
         if depth is not None and factor > 0:
@@ -500,6 +504,7 @@ class SlamSystem:
         pose_c2w = self._record_pose(w)
         kdec = self._keyframe(w, pose_c2w, threads)
         self._prune_moved_on(w, kdec)
+        self._fill_frame(w, kdec)
         # poses_c2w[-1]: mapping inline with optimise_poses may have refined this very frame's pose.
         return self._publish(w, self.poses_c2w[-1], kdec, threads, params_changed, t_start)
 
@@ -749,6 +754,29 @@ class SlamSystem:
         self.map_worker.edit_prune(self.gaussians.uids[stale])
         if self.map_worker.threaded:   # (inline, the edit pruned this very map)
             self.gaussians.prune(stale)
+
+    def _fill_frame(self, w: _FrameWork, kdec: KeyframeDecision) -> None:
+        """``mapping.fill_frames``: between keyframes, Gaussians where the tracked frame shows
+        surface the map renders nothing at (the new edge of a fast turn, background a person
+        has uncovered), so the map explains it before the next keyframe is mapped. Pixels of
+        objects are left to the keyframes, which decide them; a rejected frame adds nothing."""
+        if not self.cfg.mapping.fill_frames or kdec.is_keyframe or w.first or w.lost or not w.has_depth \
+                or not len(self.gaussians):
+            return
+        t0 = time.perf_counter()
+        out = self.render_view(se3_inverse(w.T.to(torch.float64)).numpy())
+        depth = torch.as_tensor(w.depth)
+        uncovered = (out.alpha.reshape(depth.shape) < UNCOVERED_ALPHA) & (depth > 0) \
+            & (torch.as_tensor(w.id_image) == 0)
+        if bool(uncovered.any()):
+            frame = self._keyframe_of(w, UNFITTED_KEYFRAME)
+            frame.rgb = remove_exposure(frame.rgb, *self.exposure).clamp(0.0, 1.0)  # the map's brightness
+            new = self.mapper.seed_uncovered(self.gaussians, frame, uncovered)
+            if len(new):
+                if self.map_worker.threaded:   # (inline, the edit adds them to this very map)
+                    self.gaussians.add(new)
+                self.map_worker.edit_add(new)
+        w.timing["fill"] = (time.perf_counter() - t0) * 1e3
 
     def _publish(self, w: _FrameWork, pose_c2w: np.ndarray, kdec: KeyframeDecision, threads: int,
                  params_changed: Iterable[str], t_start: float) -> FrameProcessed:
