@@ -61,7 +61,7 @@ EXPLAINED_DEPTH_FRAC = 0.05
 MAP_VIEW_TRANSLATION_M = 0.02
 #: ``keyframe_ids`` of the Gaussians a tracked frame seeds between keyframes
 #: (``mapping.fill_frames``) until a keyframe's mapping job fits them: tracking does not
-#: use them before then (an unfitted seed at a person's unmasked edge would steer it).
+#: use them before then (a seed's colour and depth come from one frame no fit has checked).
 UNFITTED_KEYFRAME = -1
 #: The probation fit renders only the Gaussians that can draw in the fitted objects' pixel
 #: boxes (the same fit, bit for bit); set False to render every one in view (the tests

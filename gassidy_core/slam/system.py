@@ -89,6 +89,24 @@ def keyframe_visible_uids(gmap: GaussianMap, visible: torch.Tensor, excluded: se
     return gmap.uids[counted]
 
 
+def _pixels_with_depth(observed_depth: torch.Tensor, id_image: np.ndarray, ids: Iterable[int]) -> torch.Tensor:
+    """[H, W] bool at ``observed_depth``'s resolution: valid depth and none of ``ids``
+    (``id_image`` resized to it, nearest)."""
+    counted = observed_depth > 0
+    ids = sorted(ids)
+    if ids:
+        h, w = observed_depth.shape
+        counted &= ~torch.as_tensor(np.isin(resize_ids(id_image, w, h), ids))
+    return counted
+
+
+def uncovered_pixels(alpha: torch.Tensor, observed_depth: torch.Tensor, id_image: np.ndarray,
+                     ids: Iterable[int]) -> torch.Tensor:
+    """[H, W] bool: the pixels with depth, of none of ``ids``, where the map renders (almost)
+    nothing (``alpha`` < ``UNCOVERED_ALPHA``); all shapes alike."""
+    return _pixels_with_depth(observed_depth, id_image, ids) & (alpha < UNCOVERED_ALPHA)
+
+
 def uncovered_share(alpha: torch.Tensor, observed_depth: torch.Tensor, id_image: np.ndarray,
                     excluded: set[int]) -> float:
     """Share of the pixels with depth where the map renders (almost) nothing
@@ -98,10 +116,7 @@ def uncovered_share(alpha: torch.Tensor, observed_depth: torch.Tensor, id_image:
     front of a surface the map had not seen. 0 when no pixel counts or shapes disagree."""
     if observed_depth.shape != alpha.shape:
         return 0.0
-    counted = observed_depth > 0
-    if excluded:
-        ids_small = resize_ids(id_image, alpha.shape[1], alpha.shape[0])
-        counted &= ~torch.as_tensor(np.isin(ids_small, sorted(excluded)))
+    counted = _pixels_with_depth(observed_depth, id_image, excluded)
     if not bool(counted.any()):
         return 0.0
     return float((alpha[counted] < UNCOVERED_ALPHA).float().mean())
@@ -766,8 +781,7 @@ class SlamSystem:
         t0 = time.perf_counter()
         out = self.render_view(se3_inverse(w.T.to(torch.float64)).numpy())
         depth = torch.as_tensor(w.depth)
-        uncovered = (out.alpha.reshape(depth.shape) < UNCOVERED_ALPHA) & (depth > 0) \
-            & (torch.as_tensor(w.id_image) == 0)
+        uncovered = uncovered_pixels(out.alpha.reshape(depth.shape), depth, w.id_image, w.present)
         if bool(uncovered.any()):
             frame = self._keyframe_of(w, UNFITTED_KEYFRAME)
             frame.rgb = remove_exposure(frame.rgb, *self.exposure).clamp(0.0, 1.0)  # the map's brightness
