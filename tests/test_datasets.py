@@ -192,6 +192,12 @@ def test_resize_with_intrinsics(tmp_path):
     src = _rgb_image(0, W, H)[..., ::-1].astype(np.float64)
     np.testing.assert_allclose(f.rgb[3, 5], src[6:8, 10:12].mean(axis=(0, 1)), atol=1)
     assert TUMDataset(root, width=16).intrinsics.height == 12          # aspect kept
+    # The sensor's images travel beside the resized ones (tracking's feature guess reads them).
+    source = f.extras["source"]
+    assert source.rgb.shape == (H, W, 3) and source.depth_m.shape == (H, W)
+    assert source.intrinsics == Intrinsics(**K_SMALL)
+    np.testing.assert_allclose(source.rgb.astype(np.float64), src, atol=0)
+    assert "source" not in TUMDataset(root)[0].extras                    # no resize, nothing kept twice
 
 
 # ---------------------------------------------------------------------------------------

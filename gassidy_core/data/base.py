@@ -16,7 +16,7 @@ import numpy as np
 
 from gassidy_core.camera import Intrinsics
 from gassidy_core.errors import DatasetError
-from gassidy_core.data.frame import Frame
+from gassidy_core.data.frame import Frame, SourceImages
 from gassidy_core.data.resize import downscale_depth
 
 
@@ -134,6 +134,8 @@ class Dataset:
         k = self.intrinsics
         h, w = frame.depth_m.shape
         if (w, h) != (k.width, k.height):
+            # Kept for what needs the sensor's detail (tracking's feature guess); nothing is copied.
+            frame.extras["source"] = SourceImages(frame.rgb, frame.depth_m, frame.intrinsics)
             frame.rgb = cv2.resize(frame.rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
             frame.depth_m = downscale_depth(frame.depth_m, k.width, k.height)
         frame.intrinsics = k

@@ -10,6 +10,16 @@ import numpy as np
 from gassidy_core.camera import Intrinsics
 
 
+@dataclass(frozen=True)
+class SourceImages:
+    """A frame as the sensor gave it (undistorted, before the resize to processing size),
+    in ``Frame.extras["source"]`` when the two sizes differ."""
+
+    rgb: np.ndarray                # uint8 [H, W, 3]
+    depth_m: np.ndarray            # float32 [H, W], 0 = invalid
+    intrinsics: Intrinsics
+
+
 @dataclass
 class Frame:
     """One RGB-D frame, undistorted and at processing resolution.
