@@ -26,6 +26,8 @@ tracking:
                          # camera's centre, the centre held) | constant_velocity (the last frame's motion
                          # repeated) | none (the previous pose); a last step above 10 cm / 10 deg is a
                          # failure, not a velocity
+  feature_guess: false   # start from the camera motion that ORB features on pixels of no object give since the
+                         # last tracked frame (PnP, RANSAC); the motion model's guess where they do not
   object_weight: equal   # fine phase: equal (the paper's L_B + sum_j L_O(j): each object's mean loss as much as
                          # the background's) | pixels (each object in use weighs as its pixels do: half the
                          # fine iterations on the real slices, but synthetic walking 2.33 cm against 1.04)
@@ -35,8 +37,9 @@ tracking:
   depth_outlier_factor: 0.0  # >= 0; background pixels whose depth the map contradicts by more than this many
                          # times the frame's median disagreement lose their depth term (SplaTAM uses 10; 0 = none,
                          # the default: 10 cost fr1/rpy's static PSNR 3 dB, docs/experiments.md)
-  centre_prior: 0.0      # >= 0; opt-in: the last camera centre as a prior on the fine pose, per m^2 relative to
-                         # the fine loss's level, fused with its curvature (docs/experiments.md; 0 = off)
+  centre_prior: 0.0      # >= 0; opt-in: the last camera centre (with feature_guess: the features') as a prior on the
+                         # fine pose, per m^2 relative to the fine loss's level, fused with its curvature
+                         # (docs/experiments.md; 0 = off)
   pyramid_levels: 1      # >= 1; tracking pyramid levels, each half the size of the one above: the coarse
                          # phase (the loss flows) runs on the coarsest, the fine phase on the finest
 

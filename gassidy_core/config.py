@@ -328,6 +328,10 @@ class TrackingConfig(_Section):
         "constant_velocity (the last frame's motion repeated) or none (the previous pose); a last step above "
         "10 cm or 10 deg is a tracking failure and is not extrapolated"
     )
+    feature_guess: bool = _field(
+        False, "start tracking from the camera motion since the last tracked frame that ORB features on the pixels "
+        "of no object give (PnP with RANSAC); the motion model's guess where they do not determine it"
+    )
     object_weight: Literal["equal", "pixels"] = _field(
         "equal", "fine phase: equal (the paper's L_B + sum_j L_O(j): each object's mean loss counts as much as "
         "the whole background's, however small the object) or pixels (each object in use weighs in proportion "
@@ -346,8 +350,9 @@ class TrackingConfig(_Section):
         0.0, "background pixels whose depth the map contradicts by more than this many times the frame's median "
         "disagreement lose their depth term in tracking (0 = none)", range=(0, None))
     centre_prior: float = _field(
-        0.0, "opt-in: weight per m^2, relative to the fine loss's own level, of the last camera centre, fused "
-        "with the fine loss's curvature after the fine phase (0 = off)", range=(0, None))
+        0.0, "opt-in: weight per m^2, relative to the fine loss's own level, of the last camera centre (with "
+        "feature_guess, the centre the features give), fused with the fine loss's curvature after the fine phase "
+        "(0 = off)", range=(0, None))
     pyramid_levels: int = _field(
         1, "tracking image pyramid levels, each half the size of the one above: the coarse phase (the loss flows) "
         "runs on the coarsest, the fine phase on the finest (1 = both at resolution_scale)", range=(1, None))

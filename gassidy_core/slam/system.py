@@ -46,6 +46,7 @@ from gassidy_core.slam.events import (
     MapSnapshot,
     ObjectDecision,
 )
+from gassidy_core.slam.feature_guess import FeatureGuess
 from gassidy_core.slam.keyframes import KeyframeDecision, KeyframeSelector
 from gassidy_core.slam.losses import adaptive_lambda, apply_exposure, remove_exposure
 from gassidy_core.slam.mapping import UNFITTED_KEYFRAME, Keyframe, Mapper, MappingStats
@@ -186,6 +187,7 @@ class _FrameWork:
     excluded: set[int] = field(default_factory=set)             # out of tracking and mapping from now on
     moved_on: set[int] = field(default_factory=set)             # excluded and moved on from their probation copy
     iters: tuple[int, int] = (0, 0)  # coarse, fine iterations
+    feature_T: torch.Tensor | None = None     # [4, 4] world-to-camera, where the features put the frame
     seed_keyframe: Keyframe | None = None
     seed_stats: MappingStats | None = None
 
@@ -240,6 +242,10 @@ class SlamSystem:
         self.cfg = cfg
         self.render_settings = RenderSettings.from_config(cfg.render)
         self.tracker = Tracker(cfg.tracking, self.render_settings)
+        if not cfg.tracking.feature_guess:
+            self.feature_guess = None
+        elif getattr(self, "feature_guess", None) is None:   # its reference comes with the next tracked frame
+            self.feature_guess = FeatureGuess()
         if hasattr(self, "lifecycle"):
             d = cfg.dynamics
             self.lifecycle.static_frames_to_return = d.static_frames_to_return
@@ -345,9 +351,30 @@ class SlamSystem:
         with torch.no_grad():
             return render_map(self.gaussians, T_w2c, intrinsics or self.intrinsics, self.render_settings)
 
-    def _initial_pose(self) -> torch.Tensor:
-        """World-to-camera start of tracking (``tracking.motion_model``)."""
-        return predict_w2c(self.poses_c2w, self.cfg.tracking.motion_model)
+    def _initial_pose(self, w: _FrameWork) -> torch.Tensor:
+        """World-to-camera start of tracking: the features' step from the last tracked
+        frame (``tracking.feature_guess``), else the motion model's guess."""
+        guess = predict_w2c(self.poses_c2w, self.cfg.tracking.motion_model)
+        if self.feature_guess is None:
+            return guess
+        t0 = time.perf_counter()
+        step = self._feature_step(w)
+        w.timing["features"] = (time.perf_counter() - t0) * 1e3
+        if step is None:
+            return guess
+        step = torch.as_tensor(step, dtype=torch.float64)
+        if not within_motion_cap(step):
+            return guess
+        w.feature_T = step @ self._last_pose_w2c()
+        return w.feature_T
+
+    def _feature_step(self, w: _FrameWork) -> np.ndarray | None:
+        """The features' step to this frame from their reference, on the sensor's images
+        where the frame carries them (keypoints at 320x240 are too few and too coarse)."""
+        src = w.frame.extras.get("source")
+        if src is None:
+            return self.feature_guess.step(w.frame.rgb, w.depth, w.id_image == 0, self.intrinsics)
+        return self.feature_guess.step(src.rgb, src.depth_m, w.id_image == 0, src.intrinsics)
 
     def _mask_unusable(self, id_image: np.ndarray, excluded: set[int], T_w2c: torch.Tensor,
                        depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -517,6 +544,8 @@ class SlamSystem:
         else:   # nothing to track against yet: the pose stays (identity at the start)
             w.T = self._last_pose_w2c()
         pose_c2w = self._record_pose(w)
+        if self.feature_guess is not None and not w.lost and (w.first or len(self.gaussians)):
+            self.feature_guess.keep()   # this frame is the features' next reference
         kdec = self._keyframe(w, pose_c2w, threads)
         self._prune_moved_on(w, kdec)
         self._fill_frame(w, kdec)
@@ -567,6 +596,9 @@ class SlamSystem:
             # probation copy is seeded instead), until its frames show it static.
             w.excluded = self.evidence.update(frame.index, w.present, {})
         w.seed_keyframe = self._keyframe_of(w, 0)
+        if self.feature_guess is not None:
+            self.feature_guess.reset()
+            self._feature_step(w)
         t0 = time.perf_counter()
         with thread_team(self._mapper_team()):
             self.gaussians, w.seed_stats = self.map_worker.initialize(w.seed_keyframe, cfg.mapping, cfg.loss)
@@ -580,9 +612,10 @@ class SlamSystem:
         """Coarse phase (its loss flows are the evidence), the objects' decisions, fine phase,
         and the checks that the pose is believable."""
         cfg, frame = self.cfg, w.frame
-        # Both phases start from the motion model's guess (tracking.motion_model); the coarse
-        # phase's loss flows are the evidence, measured from wherever it starts.
-        T_init = self._initial_pose()
+        # Both phases start from the motion model's guess (tracking.motion_model), or the
+        # features' (tracking.feature_guess); the coarse phase's loss flows are the evidence,
+        # measured from wherever it starts.
+        T_init = self._initial_pose(w)
         excluded_before = self._excluded_now()
         ids_coarse, outliers = self._mask_unusable(w.id_image, excluded_before, T_init, w.depth)
         # The coarse phase runs on the pyramid's coarsest level, the fine phase on its finest
@@ -609,7 +642,9 @@ class SlamSystem:
         included = set(w.present) - w.excluded
         fine = self.tracker.fine(self.gaussians, coarse.T_w2c, tf, included, coarse.exposure, coarse)
         if cfg.tracking.centre_prior > 0:
-            fine = self.tracker.with_centre_prior(self.gaussians, fine, tf, included, self.poses_c2w[-1][:3, 3])
+            # The features' centre where they gave one (the camera's motion measured), else the last one.
+            centre = (se3_inverse(w.feature_T).numpy() if w.feature_T is not None else self.poses_c2w[-1])[:3, 3]
+            fine = self.tracker.with_centre_prior(self.gaussians, fine, tf, included, centre)
         w.timing["fine"] = fine.time_ms
         w.last_render = fine.last_render or coarse.last_render
         self._accept_pose(w, coarse, fine, tf,
