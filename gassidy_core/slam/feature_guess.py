@@ -88,7 +88,7 @@ class FeatureGuess:
         K = np.array([[intrinsics.fx, 0.0, intrinsics.cx], [0.0, intrinsics.fy, intrinsics.cy], [0.0, 0.0, 1.0]])
         if usable.shape != (h, w):
             usable = cv2.resize(usable.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
-        # Away from the objects' edges: a keypoint's descriptor reads a 31 px patch.
+        # A band off the objects' edges, where a mask misses hair, hands and blur.
         k = 2 * max(1, round(_EDGE_BAND_PX * w / 640)) + 1
         usable = cv2.erode(usable.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         uv, descriptors, self._pending = self._keypoints(rgb, depth, usable, K)
