@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from gassidy_core.data.registry import open_dataset
-    from gassidy_core.eval.trajectory import umeyama_rigid
+    from gassidy_core.eval.trajectory import Trajectory, compute_ate
     from gassidy_core.segmentation.mask_folder import MaskFolderSegmenter
     from gassidy_core.slam.feature_guess import FeatureGuess
     from gassidy_core.slam.system import id_image_from_instances
@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ds = open_dataset(args.dataset, max_frames=args.frames, width=320, height=240)
     segmenter = MaskFolderSegmenter(args.masks, resize_to_frame=True) if args.masks else None
     guess = FeatureGuess()
-    T_w2c, poses, truth, inliers, missed, ms = np.eye(4), [], [], [], 0, []
+    T_w2c, stamps, poses, truth, inliers, missed, ms = np.eye(4), [], [], [], [], 0, []
     step = np.eye(4)
     for i in range(len(ds)):
         frame = ds[i]
@@ -59,14 +59,14 @@ def main(argv: list[str] | None = None) -> int:
                 step = found
                 inliers.append(guess.inliers)
             T_w2c = step @ T_w2c
+        stamps.append(frame.timestamp)
         poses.append(np.linalg.inv(T_w2c))
         truth.append(frame.gt_pose_c2w)
-    E = np.array([p[:3, 3] for p in poses])
-    G = np.array([t[:3, 3] for t in truth])
-    S = umeyama_rigid(E, G)
-    err = np.linalg.norm(E @ S[:3, :3].T + S[:3, 3] - G, axis=1) * 100.0
+    ate = compute_ate(Trajectory(np.array(stamps), np.array(truth), "ground truth"),
+                      Trajectory(np.array(stamps), np.array(poses), "features"))
+    err = ate.errors_cm
     print(f"{args.dataset} ({len(ds)} frames, {args.size} size, {'no object' if args.masks else 'every pixel'}): "
-          f"ATE {np.sqrt((err ** 2).mean()):.2f} cm, mean {err.mean():.2f}, first 30 mean {err[:30].mean():.2f}; "
+          f"ATE {ate.rmse_cm:.2f} cm, mean {ate.mean_cm:.2f}, first 30 mean {err[:30].mean():.2f}; "
           f"inliers median {statistics.median(inliers) if inliers else 0:.0f}, min {min(inliers, default=0)}; "
           f"frames without a guess {missed}; {statistics.median(ms[1:] or ms):.0f} ms per frame (median)")
     return 0

@@ -85,7 +85,7 @@ class FeatureGuess:
         [H, W, 3], ``depth`` metres [H, W] (0 = invalid), ``usable`` bool [H, W]: where
         keypoints may lie (no object)."""
         h, w = depth.shape
-        K = np.array([[intrinsics.fx, 0.0, intrinsics.cx], [0.0, intrinsics.fy, intrinsics.cy], [0.0, 0.0, 1.0]])
+        K = intrinsics.K
         if usable.shape != (h, w):
             usable = cv2.resize(usable.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
         # A band off the objects' edges, where a mask misses hair, hands and blur.

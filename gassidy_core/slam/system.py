@@ -544,8 +544,8 @@ class SlamSystem:
         else:   # nothing to track against yet: the pose stays (identity at the start)
             w.T = self._last_pose_w2c()
         pose_c2w = self._record_pose(w)
-        if self.feature_guess is not None and not w.lost and (w.first or len(self.gaussians)):
-            self.feature_guess.keep()   # this frame is the features' next reference
+        if self.feature_guess is not None and not w.lost:
+            self.feature_guess.keep()   # this frame (seeded or tracked) is the features' next reference
         kdec = self._keyframe(w, pose_c2w, threads)
         self._prune_moved_on(w, kdec)
         self._fill_frame(w, kdec)
